@@ -1,0 +1,3 @@
+from auvctl.cli import main
+
+main()

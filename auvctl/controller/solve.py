@@ -1,0 +1,85 @@
+"""Solving a compiled CVXPY problem and reporting its outcome as a `SolveRecord`."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import cvxpy as cp
+import numpy as np
+
+from auvctl.controller.base import SolveRecord, SolveStatus
+
+_STATUS = {
+    cp.OPTIMAL: SolveStatus.OPTIMAL,
+    cp.OPTIMAL_INACCURATE: SolveStatus.INACCURATE,
+    cp.INFEASIBLE: SolveStatus.INFEASIBLE,
+    cp.INFEASIBLE_INACCURATE: SolveStatus.INFEASIBLE,
+    cp.UNBOUNDED: SolveStatus.ERROR,
+    cp.UNBOUNDED_INACCURATE: SolveStatus.ERROR,
+}
+
+
+def installed_qp_solvers() -> list[str]:
+    """CVXPY solvers installed here that accept QPs."""
+    from cvxpy.reductions.solvers.defines import QP_SOLVERS
+
+    return [s for s in QP_SOLVERS if s in cp.installed_solvers()]
+
+
+class CvxpySolve:
+    """Re-solve a compiled (DPP) CVXPY problem with one solver.
+
+    Parameters
+    ----------
+    solver : str
+        A CVXPY solver name (``"CLARABEL"``, ``"OSQP"``, ...).
+    options : dict
+        Keyword arguments for the solver.
+    accept_inaccurate : bool
+        Whether an ``optimal_inaccurate`` answer may be used (Clarabel's "almost solved").
+    """
+
+    def __init__(self, solver: str = "CLARABEL", options: dict[str, Any] | None = None,
+                 accept_inaccurate: bool = True):
+        self.solver = solver.upper()
+        self.options = dict(options or {})
+        self.accept_inaccurate = accept_inaccurate
+
+    def __call__(self, problem: cp.Problem, variables: list[cp.Variable]) -> SolveRecord:
+        """Solve ``problem``; never raises.
+
+        Parameters
+        ----------
+        problem : cvxpy.Problem
+        variables : list of cvxpy.Variable
+            Checked for finite values before the answer is called usable.
+
+        Returns
+        -------
+        SolveRecord
+            ``status`` is OPTIMAL or INACCURATE only when the variables hold a usable,
+            finite answer.
+        """
+        t0 = time.perf_counter()
+        try:
+            problem.solve(solver=self.solver, warm_start=True, **self.options)
+        except (cp.error.SolverError, ValueError, ArithmeticError) as exc:
+            rec = SolveRecord(status=SolveStatus.ERROR, time=time.perf_counter() - t0)
+            rec.message = str(exc)  # type: ignore[attr-defined]
+            return rec
+        elapsed = time.perf_counter() - t0
+        status = _STATUS.get(problem.status, SolveStatus.ERROR)
+        if status == SolveStatus.INACCURATE and not self.accept_inaccurate:
+            status = SolveStatus.ERROR
+        if status in (SolveStatus.OPTIMAL, SolveStatus.INACCURATE):
+            for v in variables:
+                if v.value is None or not np.all(np.isfinite(v.value)):
+                    status = SolveStatus.ERROR
+                    break
+        stats = problem.solver_stats
+        iters = stats.num_iters if stats is not None and stats.num_iters is not None else -1
+        value = problem.value
+        objective = float(value) if value is not None and np.isfinite(value) else float("nan")
+        return SolveRecord(status=status, time=elapsed, iterations=int(iters),
+                           objective=objective)

@@ -1,0 +1,195 @@
+"""The proposed controller: Algorithm 1 of the paper.
+
+Each step ``k``:
+
+1. ``Q = Q2`` if ``y^d(k) = y^d(k-1)`` (constant reference, point stabilisation), else ``Q1``;
+2. solve the reachable-reference problem (20) for ``r(k)``;
+3. solve the velocity-form MPC (22) with ``r(k)``;
+4. apply ``tau(k) = tau(k-1) + Delta tau*(k|k)``, eq. (23).
+
+The docking transition (eqs. (18)-(19)) is part of the reference (`auvctl.reference`).
+
+Solver outcomes never end a run: if (22) fails, the governor's plan (feasible by
+construction) is applied; if both fail, the previous plan shifted by one step (Step I of the
+proof); when that is used up, ``tau(k-1)`` is held and the step is marked degraded.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from auvctl.controller.base import ControlStep, Fallback, SolveRecord, SolveStatus
+from auvctl.controller.lpv import lpv_model
+from auvctl.controller.solve import CvxpySolve
+from auvctl.controller.velocity_form import (
+    ConstraintSet,
+    ReachableReferenceProblem,
+    VelocityMPCProblem,
+)
+from auvctl.kinematics import Array
+from auvctl.reference import Reference
+from auvctl.vehicle import Vehicle
+
+USABLE = (SolveStatus.OPTIMAL, SolveStatus.INACCURATE)
+
+
+@dataclass(frozen=True)
+class MPCWeights:
+    """Weights of Algorithm 1 and eqs. (20)-(21), 6x6 matrices.
+
+    Attributes
+    ----------
+    Q1 : array
+        Output weight while ``y^d`` moves (trajectory tracking).
+    Q2 : array
+        Output weight while ``y^d`` is constant (point stabilisation).
+    R : array
+        Weight on input increments.
+    P : array
+        Weight of the reachable-reference problem (20).
+    """
+
+    Q1: Array
+    Q2: Array
+    R: Array
+    P: Array
+
+
+def select_Q(y_d: Array, y_d_prev: Array, weights: MPCWeights) -> tuple[Array, bool]:
+    """Algorithm 1, lines 4-8: ``Q2`` when ``Delta y^d(k) / Ts = 0``, else ``Q1``.
+
+    Returns
+    -------
+    Q : (6, 6) array
+    constant : bool
+        True when the reference is constant (``Q2`` chosen).
+    """
+    constant = bool(np.array_equal(y_d, y_d_prev))
+    return (weights.Q2 if constant else weights.Q1), constant
+
+
+class PlanMemory:
+    """The last optimal plan, for the shifted-plan fallback (Step I of the proof)."""
+
+    def __init__(self, Nu: int):
+        self.plan = np.zeros((Nu, 6))
+        self.shift = 0
+
+    def store(self, plan: Array) -> None:
+        self.plan = np.array(plan, dtype=float)
+        self.shift = 0
+
+    def next_shifted(self) -> Array | None:
+        """``Delta tau(k|k-s)`` of the plan made ``s`` steps ago, or None when used up."""
+        self.shift += 1
+        if self.shift >= len(self.plan):
+            return None
+        return self.plan[self.shift]
+
+
+class VelocityFormMPC:
+    """The velocity-form LPV-MPC with the reachable-reference governor (Algorithm 1).
+
+    Parameters
+    ----------
+    vehicle : Vehicle
+        Supplies ``M`` and ``C``, ``D`` for the LPV model (16).
+    reference : Reference
+        ``y^d(k)``, including the docking transition.
+    Ts : float
+        Control step, s.
+    N, Nu : int
+        Prediction and control horizons.
+    weights : MPCWeights
+    limits : ConstraintSet
+    solve : CvxpySolve, optional
+        How each QP is solved (CLARABEL by default); tests inject faulty solvers here.
+    governor_margin : float
+        Fraction by which the governor tightens the input, velocity and pitch bounds, so
+        that ``r(k)`` lies strictly inside what (22) can reach and (22) keeps an interior.
+    """
+
+    qp_names = ("governor", "mpc")
+
+    def __init__(
+        self,
+        vehicle: Vehicle,
+        reference: Reference,
+        Ts: float,
+        N: int,
+        Nu: int,
+        weights: MPCWeights,
+        limits: ConstraintSet,
+        solve: CvxpySolve | None = None,
+        governor_margin: float = 0.01,
+    ):
+        self.vehicle, self.reference, self.Ts = vehicle, reference, float(Ts)
+        self.N, self.Nu, self.weights, self.limits = N, Nu, weights, limits
+        self.horizon = N
+        self.solve = solve if solve is not None else CvxpySolve()
+        Bnu = Ts * vehicle.M_inv
+        self.governor = ReachableReferenceProblem(
+            N, Nu, Bnu, limits.tightened(governor_margin), weights.P
+        )
+        self.mpc = VelocityMPCProblem(N, Nu, Bnu, limits, weights.R)
+        self.memory = PlanMemory(Nu)
+        self.r_prev: Array | None = None
+
+    def reachable_reference(self, y_d: Array, x: Array) -> tuple[Array, SolveRecord, Array | None]:
+        """Solve (20) (parameters already set); fall back to ``r(k-1)``, then ``y(k)``."""
+        g = self.governor
+        g.y_d.value = y_d
+        rec = self.solve(g.problem, g.variables)
+        if rec.status in USABLE:
+            return np.asarray(g.r.value, dtype=float), rec, g.prediction.plan()
+        rec.fallback = Fallback.PREVIOUS_REFERENCE
+        r = self.r_prev if self.r_prev is not None else x[:6].copy()
+        return r, rec, None
+
+    def step(self, k: int, t: float, x: Array, x_prev: Array, tau_prev: Array) -> ControlStep:
+        """One pass of Algorithm 1's loop; see the class docstring."""
+        y_d = self.reference.at_step(k)
+        Q, _ = select_Q(y_d, self.reference.at_step(k - 1), self.weights)
+        model = lpv_model(self.vehicle, x, self.Ts)
+        self.governor.prediction.update(model, x, x_prev, tau_prev)
+        r, rec_g, governor_plan = self.reachable_reference(y_d, x)
+        self.r_prev = r
+
+        m = self.mpc
+        m.prediction.update(model, x, x_prev, tau_prev)
+        m.set_reference(r, Q)
+        rec_m = self.solve(m.problem, m.variables)
+        degraded = False
+        dnu = None
+        if rec_m.status in USABLE:
+            plan = m.prediction.plan()
+            self.memory.store(plan)
+            dtau = plan[0]
+            dnu = m.prediction.predicted_dnu()
+        elif governor_plan is not None:
+            rec_m.fallback = Fallback.GOVERNOR_PLAN
+            self.memory.store(governor_plan)
+            dtau = governor_plan[0]
+            dnu = self.governor.prediction.predicted_dnu()
+        else:
+            shifted = self.memory.next_shifted()
+            if shifted is not None:
+                rec_m.fallback = Fallback.SHIFTED_PLAN
+                dtau = shifted
+            else:
+                rec_m.fallback = Fallback.HOLD
+                dtau = np.zeros(6)
+                degraded = True
+        # eq. (23); the clip only removes solver-tolerance overshoot of |tau| <= tau_max
+        tmax = self.limits.tau_max
+        tau = np.clip(tau_prev + dtau, -tmax, tmax)
+        return ControlStep(
+            tau=tau,
+            desired=y_d,
+            reachable=np.asarray(r, dtype=float),
+            solves={"governor": rec_g, "mpc": rec_m},
+            dnu=dnu,
+            degraded=degraded,
+        )

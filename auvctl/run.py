@@ -1,0 +1,122 @@
+"""From a scenario to a finished run: build vehicle, environment, reference and controller,
+then close the loop (the data flow of the package in one place)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from auvctl import __version__
+from auvctl.controller import build_controller
+from auvctl.controller.base import Controller
+from auvctl.environment import WaveModel, WaveParameters
+from auvctl.reference import Docking, Reference, Spiral, Waypoints
+from auvctl.scenario import LoadedScenario, Scenario, SpiralReference
+from auvctl.simulator import Plant, SimulationResult, StepCallback, simulate
+from auvctl.vehicle import Vehicle, load_vehicle
+
+
+def build_reference(s: Scenario) -> Reference:
+    """The scenario's desired trajectory ``y^d(k)``."""
+    ref = s.reference
+    if isinstance(ref, SpiralReference):
+        traj = Spiral(
+            radius=ref.radius,
+            omega=ref.omega,
+            climb_rate=ref.climb_rate,
+            t_end=ref.t_end,
+            center=tuple(ref.center),
+            attitude=tuple(ref.attitude),
+        )
+    else:
+        traj = Waypoints(np.asarray(ref.points, dtype=float), ref.speed, tuple(ref.attitude))
+    docking = None
+    if ref.docking is not None:
+        docking = Docking(np.asarray(ref.docking.pose, dtype=float), ref.docking.speed)
+    return Reference(traj, s.simulation.Ts, docking)
+
+
+def build_plant(s: Scenario, vehicle: Vehicle) -> Plant:
+    """Vehicle plus current and waves; all randomness from one generator seeded by
+    ``simulation.seed``."""
+    w = s.disturbance.waves
+    params = WaveParameters(
+        xi=w.xi, omega_e=w.omega_e, K_w=w.K_w, sigma=w.sigma, d_max=w.d_max,
+        independent=w.independent,
+    )
+    rng = np.random.default_rng(s.simulation.seed)
+    h = s.simulation.Ts / s.simulation.substeps
+    waves = WaveModel(params, h, rng, enabled=w.enabled)
+    c = s.disturbance.current
+    current = np.asarray(c.velocity_ned, dtype=float) if c.enabled else None
+    return Plant(vehicle, waves, current)
+
+
+@dataclass
+class Run:
+    """Everything built from one scenario, ready to simulate."""
+
+    loaded: LoadedScenario
+    vehicle: Vehicle
+    reference: Reference
+    plant: Plant
+    controller: Controller
+
+    @property
+    def scenario(self) -> Scenario:
+        return self.loaded.scenario
+
+
+def build_run(loaded: LoadedScenario, controller: Controller | None = None) -> Run:
+    """Build the parts of a run; ``controller`` replaces the scenario's (tests, bench)."""
+    s = loaded.scenario
+    vehicle = load_vehicle(s.vehicle)
+    reference = build_reference(s)
+    plant = build_plant(s, vehicle)
+    if controller is None:
+        controller = build_controller(s, vehicle, reference)
+    return Run(loaded, vehicle, reference, plant, controller)
+
+
+def run_scenario(
+    loaded: LoadedScenario,
+    on_step: StepCallback | None = None,
+    controller: Controller | None = None,
+) -> SimulationResult:
+    """Simulate a loaded scenario.
+
+    Parameters
+    ----------
+    loaded : LoadedScenario
+    on_step : callable, optional
+        Progress callback, see `auvctl.simulator.simulate`.
+    controller : Controller, optional
+        Use this controller instead of the scenario's.
+
+    Returns
+    -------
+    SimulationResult
+        With ``metadata`` holding what the log's root attributes need.
+    """
+    run = build_run(loaded, controller)
+    s = run.scenario
+    x0 = np.concatenate((s.initial.eta, s.initial.nu))
+    res = simulate(
+        run.plant, run.controller, x0, s.simulation.Ts, s.simulation.steps,
+        s.simulation.substeps, on_step,
+    )
+    res.metadata = {
+        "auvctl_version": __version__,
+        "scenario": loaded.text,
+        "scenario_name": s.name,
+        "source": loaded.source,
+        "overrides": list(loaded.overrides),
+        "seed": s.simulation.seed,
+        "controller": s.controller.type if controller is None else type(controller).__name__,
+        "vehicle": run.vehicle.name,
+        "Ts": s.simulation.Ts,
+        "limits": s.limits.model_dump(),
+        "workspace": None if s.workspace is None else s.workspace.model_dump(),
+    }
+    return res

@@ -1,0 +1,424 @@
+"""Scenario files: the validated settings of one run (SPEC §6).
+
+A scenario is a TOML file; every key is checked (unknown keys are errors), defaults are the
+paper's (Table II, Section IV-A). Limits live here, vehicle numbers live in the vehicle file.
+`load_scenario` accepts a path or the name of a shipped scenario, and ``--set``-style
+overrides ``KEY=VALUE`` in TOML value syntax.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import tomllib
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+import tomli_w
+from pydantic import Field, NonNegativeFloat, PositiveFloat, PositiveInt, model_validator
+
+from auvctl.errors import InputError, Problem
+from auvctl.validation import StrictModel, parse_toml, read_toml, validate
+
+Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+Vec6 = Annotated[list[float], Field(min_length=6, max_length=6)]
+PositiveVec3 = Annotated[list[PositiveFloat], Field(min_length=3, max_length=3)]
+PositiveVec6 = Annotated[list[PositiveFloat], Field(min_length=6, max_length=6)]
+#: A weight matrix: a scalar (times I), a diagonal of six entries, or a full 6x6 matrix.
+Weight = float | Vec6 | Annotated[list[Vec6], Field(min_length=6, max_length=6)]
+
+PI_6 = math.pi / 6
+
+
+def weight_matrix(w: Weight) -> np.ndarray:
+    """A scenario weight as a 6x6 matrix."""
+    a = np.asarray(w, dtype=float)
+    if a.ndim == 0:
+        return float(a) * np.eye(6)
+    if a.ndim == 1:
+        return np.diag(a)
+    return 0.5 * (a + a.T)
+
+
+def _check_weight(w: Weight, *, definite: bool) -> Weight:
+    M = weight_matrix(w)
+    a = np.asarray(w, dtype=float)
+    if a.ndim == 2 and not np.allclose(a, a.T, atol=1e-9 * max(1.0, np.abs(a).max())):
+        raise ValueError("weight matrix must be symmetric")
+    eig = np.linalg.eigvalsh(M).min()
+    if definite and eig <= 0:
+        raise ValueError(f"weight must be positive definite (smallest eigenvalue {eig:.4g})")
+    if not definite and eig < 0:
+        raise ValueError(f"weight must not be negative (smallest eigenvalue {eig:.4g})")
+    return w
+
+
+class SimulationSettings(StrictModel):
+    """Time settings of the run."""
+
+    duration: PositiveFloat = 500.0
+    """Simulated time, s."""
+    Ts: PositiveFloat = 0.1
+    """Control step, s."""
+    substeps: PositiveInt = 10
+    """RK4 steps per control interval (the wave model advances at the same sub-step)."""
+    seed: int = 0
+    """Seed of the run's single random generator."""
+
+    @property
+    def steps(self) -> int:
+        """Number of control intervals, ``round(duration / Ts)``."""
+        return max(1, round(self.duration / self.Ts))
+
+
+class InitialState(StrictModel):
+    """Initial state; ``x(-1) = x(0)`` and ``tau(-1) = 0`` (SPEC §1)."""
+
+    eta: Vec6 = [0.0] * 6
+    """``[x, y, z, phi, theta, psi]`` in m and rad."""
+    nu: Vec6 = [0.0] * 6
+    """``[u, v, w, p, q, r]`` in m/s and rad/s."""
+
+
+class DockingSettings(StrictModel):
+    """Docking transition, eqs. (18)-(19)."""
+
+    pose: Vec6
+    """Docking pose ``y_s^d``, m and rad."""
+    speed: PositiveFloat = 0.15
+    """Resultant transition speed ``U_s``, m/s."""
+
+
+class SpiralReference(StrictModel):
+    """Helix of eq. (26)."""
+
+    type: Literal["spiral"]
+    radius: PositiveFloat = 10.0
+    """m"""
+    omega: float = 0.03
+    """rad/s"""
+    climb_rate: float = -0.5
+    """dz/dt in m/s (NED: negative climbs)."""
+    t_end: PositiveFloat = 350.0
+    """End of the spiral, s."""
+    center: Vec3 = [0.0, 0.0, 0.0]
+    """m"""
+    attitude: Vec3 = [0.0, 0.0, PI_6]
+    """``(phi, theta, psi)`` in rad."""
+    docking: DockingSettings | None = None
+
+
+class WaypointReference(StrictModel):
+    """Straight lines through waypoints at constant speed, then the last point held."""
+
+    type: Literal["waypoints"]
+    points: Annotated[list[Vec3], Field(min_length=2)]
+    """Waypoints in m (NED)."""
+    speed: PositiveFloat = 0.25
+    """Speed along the lines, m/s."""
+    attitude: Vec3 = [0.0, 0.0, 0.0]
+    """``(phi, theta, psi)`` in rad."""
+    docking: DockingSettings | None = None
+
+    @model_validator(mode="after")
+    def _has_length(self) -> WaypointReference:
+        if np.linalg.norm(np.diff(np.asarray(self.points), axis=0), axis=1).sum() <= 0:
+            raise ValueError("waypoints must not all coincide")
+        return self
+
+
+ReferenceSettings = Annotated[SpiralReference | WaypointReference, Field(discriminator="type")]
+
+
+class ControllerSettings(StrictModel):
+    """Controller settings; the defaults are the proposed controller's of Table II."""
+
+    type: Literal["velocity", "baseline"] = "velocity"
+    """``velocity`` (the paper's proposed controller) or ``baseline`` ("MPC [31]")."""
+    N: Annotated[int, Field(ge=2)] = 20
+    """Prediction horizon, steps."""
+    Nu: PositiveInt = 5
+    """Control horizon, steps (``Nu <= N``); the input is held after it."""
+    Q1: Weight = [2000.0, 2000.0, 2000.0, 1000.0, 1000.0, 1000.0]
+    """Output weight while the reference moves (Algorithm 1)."""
+    Q2: Weight = 1000.0
+    """Output weight while the reference is constant (Algorithm 1)."""
+    R: Weight = 0.05
+    """Weight on the input increments."""
+    P: Weight = 1.0
+    """Weight of the reachable-reference problem (20)."""
+
+    @model_validator(mode="after")
+    def _check(self) -> ControllerSettings:
+        if self.Nu > self.N:
+            raise ValueError(f"Nu = {self.Nu} must not exceed N = {self.N}")
+        return self
+
+    @model_validator(mode="after")
+    def _weights(self) -> ControllerSettings:
+        for name, definite in (("Q1", False), ("Q2", False), ("R", True), ("P", True)):
+            try:
+                _check_weight(getattr(self, name), definite=definite)
+            except ValueError as exc:
+                raise ValueError(f"{name}: {exc}") from None
+        return self
+
+
+class LimitSettings(StrictModel):
+    """Input and state bounds (paper Section IV-A)."""
+
+    tau_max: PositiveVec6 = [600.0, 600.0, 600.0, 300.0, 300.0, 300.0]
+    """``|tau| <= tau_max``, N and N m."""
+    velocity_max: PositiveVec3 = [1.5, 1.0, 0.5]
+    """``|u|, |v|, |w|`` bounds, m/s."""
+    theta_max: Annotated[float, Field(gt=0, lt=math.pi / 2)] = 1.0
+    """``|theta|`` bound, rad (below pi/2, where J(eta) is singular)."""
+
+
+Interval = float | Annotated[list[float], Field(min_length=2, max_length=2)]
+
+
+class WorkspaceSettings(StrictModel):
+    """Box the reachable reference ``r(k)`` must stay in: half-widths or ``[min, max]``, m."""
+
+    x: Interval | None = None
+    y: Interval | None = None
+    z: Interval | None = None
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper bounds on ``(x, y, z)``; ``-inf``/``inf`` where unbounded."""
+        lo, hi = np.full(3, -np.inf), np.full(3, np.inf)
+        for i, v in enumerate((self.x, self.y, self.z)):
+            if v is None:
+                continue
+            if isinstance(v, list):
+                lo[i], hi[i] = v
+            else:
+                lo[i], hi[i] = -abs(v), abs(v)
+        return lo, hi
+
+    @model_validator(mode="after")
+    def _not_empty(self) -> WorkspaceSettings:
+        for axis in ("x", "y", "z"):
+            v = getattr(self, axis)
+            if isinstance(v, list) and v[0] > v[1]:
+                raise ValueError(f"{axis}: empty interval [{v[0]}, {v[1]}]")
+            if isinstance(v, float) and v < 0:
+                raise ValueError(f"{axis}: a half-width must not be negative")
+        return self
+
+
+class CurrentSettings(StrictModel):
+    """Constant, irrotational ocean current."""
+
+    enabled: bool = True
+    velocity_ned: Vec3 = [0.2, 0.15, 0.1]
+    """Earth-frame current ``v_c``, m/s."""
+
+
+class WaveSettings(StrictModel):
+    """Wave model, eqs. (10)-(11)."""
+
+    enabled: bool = True
+    independent: bool = False
+    """One signal for all six DoFs (the paper) or six independent signals."""
+    xi: PositiveFloat = 0.2573
+    omega_e: PositiveFloat = 0.8
+    """rad/s"""
+    K_w: NonNegativeFloat = 1.5
+    sigma: NonNegativeFloat = 0.15
+    d_max: NonNegativeFloat = 100.0
+    """Bound of the Wiener bias, N and N m."""
+
+
+class DisturbanceSettings(StrictModel):
+    """Ocean disturbances."""
+
+    current: CurrentSettings = CurrentSettings()
+    waves: WaveSettings = WaveSettings()
+
+
+class SolverSettings(StrictModel):
+    """QP solver used by CVXPY for both problems."""
+
+    name: str = "CLARABEL"
+    """Any installed CVXPY QP solver (``CLARABEL``, ``OSQP``, ``PIQP``, ...)."""
+    options: dict[str, float | int | bool | str] = {}
+    """Passed to the solver as keyword arguments."""
+
+
+class Scenario(StrictModel):
+    """One run: vehicle, environment, reference, controller and simulation settings."""
+
+    name: str = "scenario"
+    description: str = ""
+    vehicle: str = "naminow_d"
+    """Shipped vehicle name or path to a vehicle TOML file."""
+    simulation: SimulationSettings = SimulationSettings()
+    initial: InitialState = InitialState()
+    reference: ReferenceSettings
+    controller: ControllerSettings = ControllerSettings()
+    limits: LimitSettings = LimitSettings()
+    workspace: WorkspaceSettings | None = None
+    disturbance: DisturbanceSettings = DisturbanceSettings()
+    solver: SolverSettings = SolverSettings()
+
+    def to_toml(self) -> str:
+        """The resolved scenario (defaults filled in) as TOML text; loading it gives back an
+        equal scenario."""
+        return tomli_w.dumps(self.model_dump(mode="json", exclude_none=True))
+
+
+@dataclass
+class LoadedScenario:
+    """A scenario with where it came from.
+
+    Attributes
+    ----------
+    scenario : Scenario
+    source : str
+        Path or name it was loaded from.
+    overrides : list of str
+        The ``KEY=VALUE`` overrides applied, in order.
+    warnings : list of str
+        Things that are allowed but probably not meant (e.g. a workspace that excludes the
+        initial position).
+    """
+
+    scenario: Scenario
+    source: str
+    overrides: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def text(self) -> str:
+        return self.scenario.to_toml()
+
+
+def scenario_dir() -> Path:
+    """Folder of the shipped scenarios (package data, or the repository's ``scenarios/``)."""
+    packaged = Path(str(resources.files("auvctl"))) / "scenarios"
+    if packaged.is_dir():
+        return packaged
+    return Path(__file__).resolve().parent.parent / "scenarios"
+
+
+def shipped_scenarios() -> list[str]:
+    """Names of the shipped scenarios."""
+    return sorted(p.stem for p in scenario_dir().glob("*.toml"))
+
+
+def resolve_scenario_path(name_or_path: str | Path) -> Path:
+    """A path as given if it exists or looks like a file, else a shipped scenario by name."""
+    p = Path(name_or_path)
+    if p.exists() or p.suffix == ".toml" or len(p.parts) > 1:
+        return p
+    return scenario_dir() / f"{p.name}.toml"
+
+
+def parse_override(item: str) -> tuple[list[str], Any]:
+    """Parse ``KEY=VALUE`` (TOML value syntax; a bare word is taken as a string).
+
+    Returns
+    -------
+    keys : list of str
+        The dotted key split into its parts.
+    value : any
+    """
+    if "=" not in item:
+        raise InputError("--set", [Problem(item, "expected KEY=VALUE")])
+    key, raw = item.split("=", 1)
+    key, raw = key.strip(), raw.strip()
+    parts = key.split(".")
+    if not key or any(not p.strip() for p in parts):
+        raise InputError("--set", [Problem(item, "empty key")])
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        if raw and all(c.isalnum() or c in "_-./" for c in raw):
+            value = raw  # bare word, e.g. controller.type=baseline
+        else:
+            raise InputError("--set", [Problem(key, f"cannot parse value {raw!r}")]) from None
+    return parts, value
+
+
+def apply_overrides(data: dict[str, Any], overrides: Sequence[str]) -> dict[str, Any]:
+    """Apply ``KEY=VALUE`` overrides to raw scenario data (a deep copy is returned)."""
+    out = copy.deepcopy(data)
+    for item in overrides:
+        parts, value = parse_override(item)
+        node = out
+        for p in parts[:-1]:
+            nxt = node.get(p)
+            if nxt is None:
+                nxt = node[p] = {}
+            elif not isinstance(nxt, dict):
+                raise InputError("--set", [Problem(".".join(parts), f"{p!r} is not a table")])
+            node = nxt
+        node[parts[-1]] = value
+    return out
+
+
+def _scenario_warnings(s: Scenario) -> list[str]:
+    out = []
+    if s.workspace is not None:
+        lo, hi = s.workspace.bounds()
+        p0 = np.asarray(s.initial.eta[:3])
+        if np.any(p0 < lo) or np.any(p0 > hi):
+            out.append(
+                "workspace: the initial position lies outside the workspace box; "
+                "the governor will steer the reference into it"
+            )
+    return out
+
+
+def scenario_from_dict(
+    data: dict[str, Any], source: str, overrides: Sequence[str] = ()
+) -> LoadedScenario:
+    """Validate raw scenario data (with overrides) into a `LoadedScenario`."""
+    data = apply_overrides(data, overrides)
+    scenario = validate(Scenario, data, source + (" (with --set)" if overrides else ""))
+    return LoadedScenario(scenario, source, list(overrides), _scenario_warnings(scenario))
+
+
+def load_scenario(name_or_path: str | Path, overrides: Sequence[str] = ()) -> LoadedScenario:
+    """Load, override and validate a scenario.
+
+    Parameters
+    ----------
+    name_or_path : str or Path
+        A TOML file, or the name of a shipped scenario (``case1_spiral``).
+    overrides : sequence of str
+        ``KEY=VALUE`` items, dotted keys, TOML values (``controller.R=0.5``).
+
+    Returns
+    -------
+    LoadedScenario
+
+    Raises
+    ------
+    InputError
+        Missing file, syntax error, unknown key, wrong type or out-of-range value; every
+        problem with its key path.
+    """
+    path = resolve_scenario_path(name_or_path)
+    if not path.exists():
+        known = ", ".join(shipped_scenarios())
+        raise InputError(str(path), [Problem("", f"scenario not found (shipped: {known})")])
+    return scenario_from_dict(read_toml(path), str(path), overrides)
+
+
+def scenario_from_text(text: str, source: str = "<scenario>") -> LoadedScenario:
+    """Validate a scenario given as TOML text (e.g. the copy stored in a log)."""
+    return scenario_from_dict(parse_toml(text, source), source)
+
+
+def warn_scenario(loaded: LoadedScenario) -> None:
+    """Issue the scenario's warnings as Python warnings (library use)."""
+    for w in loaded.warnings:
+        warnings.warn(f"{loaded.source}: {w}", stacklevel=2)

@@ -1,0 +1,262 @@
+"""Closed-loop simulation: fixed-step RK4 on the plant, zero-order hold on the input (SPEC §4).
+
+Per control interval ``[t_k, t_{k+1})`` the simulator takes ``substeps`` RK4 steps with
+``tau(k)`` held, the wave force held over each sub-step and the wave state advanced after it.
+Results go into preallocated arrays with named fields (`SimulationResult`).
+"""
+
+from __future__ import annotations
+
+import math
+import time as _time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from auvctl.controller.base import ControlStep, Controller
+from auvctl.environment import WaveModel, current_body
+from auvctl.kinematics import Array
+from auvctl.vehicle import Vehicle
+
+#: |theta| at which a run stops: J(eta) is singular at pi/2
+PITCH_STOP = math.pi / 2 - 1e-6
+
+
+@dataclass
+class Plant:
+    """The simulated vehicle in its environment, eq. (12).
+
+    Attributes
+    ----------
+    vehicle : Vehicle
+    waves : WaveModel
+        Advanced at the sub-step ``Ts / substeps``.
+    current_ned : (3,) array or None
+        Earth-frame current, m/s (None: no current).
+    restoring, damping : bool
+        Switch ``g(eta)`` and ``D(nu)`` (tests of invariants).
+    """
+
+    vehicle: Vehicle
+    waves: WaveModel
+    current_ned: Array | None = None
+    restoring: bool = True
+    damping: bool = True
+
+    def derivative(self, x: Array, tau: Array, tau_wave: Array) -> Array:
+        return self.vehicle.state_derivative(
+            x, tau, tau_wave, self.current_ned, restoring=self.restoring, damping=self.damping
+        )
+
+    def advance(self, x: Array, tau: Array, Ts: float, substeps: int) -> Array:
+        """Integrate over one control interval with ``tau`` held; returns ``x(k+1)``."""
+        h = Ts / substeps
+        f = self.derivative
+        for _ in range(substeps):
+            tw = self.waves.force()
+            k1 = f(x, tau, tw)
+            k2 = f(x + 0.5 * h * k1, tau, tw)
+            k3 = f(x + 0.5 * h * k2, tau, tw)
+            k4 = f(x + h * k3, tau, tw)
+            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            self.waves.advance()
+        return x
+
+
+SOLVER_FIELDS = ("status", "fallback", "time", "iterations", "objective")
+
+
+@dataclass
+class SimulationResult:
+    """A run's time series; row ``k`` refers to ``t_k = k Ts`` (SPEC §1).
+
+    Attributes
+    ----------
+    time : (n,) array
+        s
+    eta, nu : (n, 6) arrays
+        Measured state ``x(k)``.
+    tau : (n, 6) array
+        Input applied on ``[t_k, t_{k+1})``, N and N m.
+    desired, reachable : (n, 6) arrays
+        ``y^d(k)`` and ``r(k)``.
+    tau_wave : (n, 6) array
+        Wave force at ``t_k``.
+    current_body : (n, 6) array
+        ``nu_c`` at ``t_k``, m/s.
+    step_time : (n,) array
+        Controller wall time per step, s.
+    solver : dict
+        ``solver[qp][field]`` (n,) arrays for ``field`` in `SOLVER_FIELDS`.
+    dnu : (n, N, 6) array
+        Predicted ``Delta nu(k+j|k)``.
+    degraded : (n,) bool array
+    complete : bool
+        False when the run stopped early.
+    stop_reason : str
+        ``""`` for a complete run.
+    """
+
+    time: Array
+    eta: Array
+    nu: Array
+    tau: Array
+    desired: Array
+    reachable: Array
+    tau_wave: Array
+    current_body: Array
+    step_time: Array
+    solver: dict[str, dict[str, Array]]
+    dnu: Array
+    degraded: Array
+    complete: bool = True
+    stop_reason: str = ""
+    metadata: dict = field(default_factory=dict)
+
+    @property
+    def n(self) -> int:
+        """Number of rows."""
+        return len(self.time)
+
+    @property
+    def x(self) -> Array:
+        """State ``[eta, nu]``, shape (n, 12)."""
+        return np.hstack((self.eta, self.nu))
+
+    def fallback_count(self) -> dict[str, int]:
+        """Steps on which each QP's answer was replaced by a fallback."""
+        return {qp: int(np.count_nonzero(d["fallback"])) for qp, d in self.solver.items()}
+
+    @classmethod
+    def allocate(cls, n: int, horizon: int, qp_names: tuple[str, ...]) -> SimulationResult:
+        nan6 = lambda: np.full((n, 6), np.nan)  # noqa: E731
+        solver = {
+            qp: {
+                "status": np.full(n, 4, dtype=np.int8),
+                "fallback": np.zeros(n, dtype=np.int8),
+                "time": np.zeros(n),
+                "iterations": np.full(n, -1, dtype=np.int32),
+                "objective": np.full(n, np.nan),
+            }
+            for qp in qp_names
+        }
+        return cls(
+            time=np.full(n, np.nan),
+            eta=nan6(),
+            nu=nan6(),
+            tau=nan6(),
+            desired=nan6(),
+            reachable=nan6(),
+            tau_wave=nan6(),
+            current_body=nan6(),
+            step_time=np.zeros(n),
+            solver=solver,
+            dnu=np.full((n, horizon, 6), np.nan, dtype=np.float32),
+            degraded=np.zeros(n, dtype=bool),
+        )
+
+    def truncate(self, n: int) -> None:
+        """Keep the first ``n`` rows (after an early stop)."""
+        for name in ("time", "eta", "nu", "tau", "desired", "reachable", "tau_wave",
+                     "current_body", "step_time", "dnu", "degraded"):
+            setattr(self, name, getattr(self, name)[:n])
+        for d in self.solver.values():
+            for key in d:
+                d[key] = d[key][:n]
+
+
+StepCallback = Callable[[int, int, float, ControlStep, float], None]
+
+
+def _record(res: SimulationResult, k: int, out: ControlStep) -> None:
+    res.tau[k] = out.tau
+    res.desired[k] = out.desired
+    res.reachable[k] = out.reachable
+    res.degraded[k] = out.degraded
+    if out.dnu is not None:
+        res.dnu[k] = out.dnu
+    for qp, rec in out.solves.items():
+        d = res.solver[qp]
+        d["status"][k] = int(rec.status)
+        d["fallback"][k] = int(rec.fallback)
+        d["time"][k] = rec.time
+        d["iterations"][k] = rec.iterations
+        d["objective"][k] = rec.objective
+
+
+def simulate(
+    plant: Plant,
+    controller: Controller,
+    x0: Array,
+    Ts: float,
+    steps: int,
+    substeps: int = 10,
+    on_step: StepCallback | None = None,
+) -> SimulationResult:
+    """Close the loop for ``steps`` control intervals.
+
+    The result has ``steps + 1`` rows, ``t_k = k Ts`` for ``k = 0..steps``; the input of
+    the last row is computed but not applied. The run stops early, cleanly, when the state
+    becomes non-finite or ``|theta|`` reaches pi/2, or on KeyboardInterrupt; then
+    ``complete`` is False and ``stop_reason`` says why.
+
+    Parameters
+    ----------
+    plant : Plant
+    controller : Controller
+    x0 : (12,) array
+        Initial state ``[eta; nu]``.
+    Ts : float
+        Control step, s.
+    steps : int
+        Number of control intervals.
+    substeps : int
+        RK4 steps per interval.
+    on_step : callable, optional
+        ``on_step(k, n_rows, t_k, control_step, controller_seconds)`` after each step.
+
+    Returns
+    -------
+    SimulationResult
+    """
+    n = steps + 1
+    res = SimulationResult.allocate(n, controller.horizon, tuple(controller.qp_names))
+    x = np.asarray(x0, dtype=float).copy()
+    x_prev = x.copy()
+    tau_prev = np.zeros(6)
+    vc = plant.current_ned
+    k = 0
+    try:
+        for k in range(n):
+            t = k * Ts
+            res.time[k] = t
+            res.eta[k], res.nu[k] = x[:6], x[6:]
+            res.tau_wave[k] = plant.waves.force()
+            res.current_body[k] = current_body(x[:6], vc) if vc is not None else 0.0
+            t0 = _time.perf_counter()
+            out = controller.step(k, t, x, x_prev, tau_prev)
+            dt = _time.perf_counter() - t0
+            res.step_time[k] = dt
+            _record(res, k, out)
+            if on_step is not None:
+                on_step(k, n, t, out, dt)
+            if k == n - 1:
+                break
+            x_next = plant.advance(x, np.asarray(out.tau, dtype=float), Ts, substeps)
+            if not np.all(np.isfinite(x_next)):
+                res.complete, res.stop_reason = False, f"non-finite state at t = {t + Ts:.3f} s"
+                break
+            if abs(x_next[4]) >= PITCH_STOP:
+                res.complete = False
+                res.stop_reason = f"|theta| reached pi/2 at t = {t + Ts:.3f} s"
+                break
+            x_prev, x, tau_prev = x, x_next, np.asarray(out.tau, dtype=float)
+    except KeyboardInterrupt:
+        res.complete, res.stop_reason = False, f"interrupted at t = {k * Ts:.3f} s"
+        # the row being filled when the interrupt came is not complete
+        res.truncate(k)
+        return res
+    if not res.complete:
+        res.truncate(k + 1)
+    return res

@@ -1,0 +1,143 @@
+"""Reading TOML files into validated pydantic models, with errors that name file and key."""
+
+from __future__ import annotations
+
+import math
+import re
+import tomllib
+from pathlib import Path
+from typing import Any, TypeVar
+
+from pydantic import BaseModel, ConfigDict, ValidationError
+
+from auvctl.errors import InputError, Problem
+
+M = TypeVar("M", bound=BaseModel)
+
+
+class StrictModel(BaseModel):
+    """Base of every settings model: unknown keys are errors, NaN and inf are rejected."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """Read a TOML file, turning a missing file or a syntax error into an `InputError`.
+
+    Parameters
+    ----------
+    path : str or Path
+
+    Returns
+    -------
+    dict
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError(str(path), [Problem("", "file not found")]) from None
+    except IsADirectoryError:
+        raise InputError(str(path), [Problem("", "is a folder, not a TOML file")]) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(str(path), [Problem("", f"cannot be read: {exc}")]) from None
+    return parse_toml(text, str(path))
+
+
+def parse_toml(text: str, source: str) -> dict[str, Any]:
+    """Parse TOML text; a syntax error is reported with its line and column.
+
+    Parameters
+    ----------
+    text : str
+    source : str
+        Name of the file the text came from, for messages.
+
+    Returns
+    -------
+    dict
+    """
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        msg = str(exc)
+        m = re.search(r"\(at line (\d+), column (\d+)\)", msg)
+        where = f"line {m.group(1)}, column {m.group(2)}: " if m else ""
+        reason = re.sub(r"\s*\(at line \d+, column \d+\)", "", msg)
+        raise InputError(source, [Problem("", f"TOML syntax error at {where}{reason}")]) from None
+
+
+def _loc_to_key(loc: tuple[Any, ...]) -> str:
+    key = ""
+    for part in loc:
+        if isinstance(part, int):
+            key += f"[{part}]"
+        elif part in ("function-after", "function-before", "function-wrap"):
+            continue
+        else:
+            key += ("." if key else "") + str(part)
+    return key
+
+
+def problems_from(exc: ValidationError, prefix: str = "") -> list[Problem]:
+    """Turn a pydantic error into one `Problem` per failing key.
+
+    Parameters
+    ----------
+    exc : pydantic.ValidationError
+    prefix : str
+        Dotted path the validated object lives at.
+
+    Returns
+    -------
+    list of Problem
+    """
+    out = []
+    for err in exc.errors(include_url=False):
+        loc = tuple(p for p in err["loc"] if not (isinstance(p, str) and "[" in p and "]" in p))
+        key = _loc_to_key(loc)
+        if prefix:
+            key = f"{prefix}.{key}" if key else prefix
+        msg = err["msg"]
+        if err["type"] == "extra_forbidden":
+            msg = "unknown key"
+        elif err["type"] == "missing":
+            msg = "required key is missing"
+        msg = msg.removeprefix("Value error, ")
+        out.append(Problem(key, msg))
+    return out
+
+
+def validate(model: type[M], data: dict[str, Any], source: str) -> M:
+    """Validate ``data`` against ``model``; every problem is reported at once.
+
+    Parameters
+    ----------
+    model : pydantic model class
+    data : dict
+    source : str
+        File name for messages.
+
+    Returns
+    -------
+    instance of ``model``
+
+    Raises
+    ------
+    InputError
+        With every problem and its dotted key path.
+    """
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        raise InputError(source, problems_from(exc)) from None
+
+
+def check_finite(values: Any, what: str) -> None:
+    """Raise `ValueError` unless every number in ``values`` is finite."""
+    flat = values if isinstance(values, (list, tuple)) else [values]
+    for v in flat:
+        if isinstance(v, (list, tuple)):
+            check_finite(v, what)
+        elif not math.isfinite(float(v)):
+            raise ValueError(f"{what} must be finite")

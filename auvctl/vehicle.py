@@ -1,0 +1,352 @@
+"""The vehicle: rigid-body, added-mass, damping and restoring model (paper eq. (2), Appendix A).
+
+The numbers live in a TOML data file (``auvctl/data/naminow_d.toml`` for the Naminow-D);
+another vehicle is another file. `load_vehicle` validates it and returns a `Vehicle` whose
+methods give ``M``, ``C(nu)``, ``D(nu)``, ``g(eta)``, ``J(eta)`` and the plant's state
+derivative of eq. (12).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+from pydantic import Field, PositiveFloat, model_validator
+
+from auvctl.errors import InputError, Problem
+from auvctl.kinematics import Array, kinematics_matrix, skew
+from auvctl.validation import StrictModel, read_toml, validate
+
+DATA_DIR = Path(__file__).parent / "data"
+DEFAULT_VEHICLE = "naminow_d"
+
+Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+
+
+class RigidBody(StrictModel):
+    """Rigid-body parameters: mass (kg), weight and buoyancy (N), CG/CB (m), inertias (kg m^2)."""
+
+    m: PositiveFloat
+    W: PositiveFloat
+    B: PositiveFloat
+    r_g: Vec3
+    r_b: Vec3
+    I_xx: PositiveFloat
+    I_yy: PositiveFloat
+    I_zz: PositiveFloat
+
+
+class AddedMass(StrictModel):
+    """Added-mass derivatives in Fossen's notation (``X_udot`` = X due to udot)."""
+
+    X_udot: float
+    Y_vdot: float
+    Z_wdot: float
+    Y_rdot: float
+    Z_qdot: float
+    M_wdot: float
+    N_vdot: float
+    K_pdot: float
+    M_qdot: float
+    N_rdot: float
+
+
+class Damping(StrictModel):
+    """Quadratic damping derivatives (``X_uu`` = X_|u|u)."""
+
+    X_uu: float
+    Y_vv: float
+    Z_ww: float
+    K_pp: float
+    M_qq: float
+    N_rr: float
+    Y_rr: float
+    Z_qq: float
+    M_ww: float
+    N_vv: float
+
+
+class VehicleFile(StrictModel):
+    """Schema of a vehicle data file."""
+
+    name: str
+    source: str = ""
+    rigid_body: RigidBody
+    added_mass: AddedMass
+    damping: Damping
+
+    @model_validator(mode="after")
+    def _mass_matrix_positive_definite(self) -> VehicleFile:
+        M = mass_matrix(self)
+        if not np.allclose(M, M.T, rtol=0, atol=1e-9):
+            raise ValueError("the mass matrix M = M_RB + M_A is not symmetric")
+        eig = np.linalg.eigvalsh(0.5 * (M + M.T))
+        if eig.min() <= 0:
+            raise ValueError(
+                f"the mass matrix M = M_RB + M_A is not positive definite "
+                f"(smallest eigenvalue {eig.min():.4g})"
+            )
+        return self
+
+
+def rigid_body_mass(rb: RigidBody) -> Array:
+    """``M_RB = [[m I, -m S(r_g)], [m S(r_g), I_b]]`` (Appendix A), kg and kg m^2."""
+    S = skew(np.asarray(rb.r_g, dtype=float))
+    M = np.zeros((6, 6))
+    M[:3, :3] = rb.m * np.eye(3)
+    M[:3, 3:] = -rb.m * S
+    M[3:, :3] = rb.m * S
+    M[3:, 3:] = np.diag([rb.I_xx, rb.I_yy, rb.I_zz])
+    return M
+
+
+def added_mass(am: AddedMass) -> Array:
+    """``M_A = -[[X_udot ...]]`` laid out as in Appendix A (positive diagonal)."""
+    A = np.zeros((6, 6))
+    A[0, 0] = am.X_udot
+    A[1, 1], A[1, 5] = am.Y_vdot, am.Y_rdot
+    A[2, 2], A[2, 4] = am.Z_wdot, am.Z_qdot
+    A[3, 3] = am.K_pdot
+    A[4, 2], A[4, 4] = am.M_wdot, am.M_qdot
+    A[5, 1], A[5, 5] = am.N_vdot, am.N_rdot
+    return -A
+
+
+def damping_coefficients(d: Damping) -> Array:
+    """``D_coef`` of Appendix A, so that ``D(nu) nu = -D_coef (|nu| * nu)``."""
+    D = np.zeros((6, 6))
+    D[0, 0] = d.X_uu
+    D[1, 1], D[1, 5] = d.Y_vv, d.Y_rr
+    D[2, 2], D[2, 4] = d.Z_ww, d.Z_qq
+    D[3, 3] = d.K_pp
+    D[4, 2], D[4, 4] = d.M_ww, d.M_qq
+    D[5, 1], D[5, 5] = d.N_vv, d.N_rr
+    return D
+
+
+def mass_matrix(spec: VehicleFile) -> Array:
+    """``M = M_RB + M_A`` (kg, kg m, kg m^2)."""
+    return rigid_body_mass(spec.rigid_body) + added_mass(spec.added_mass)
+
+
+def coriolis_matrix_of(Mp: Array, nu: Array) -> Array:
+    """Skew-symmetric Coriolis matrix of a 6x6 mass matrix (SPEC §2).
+
+    ``C(nu) = [[0, -S(M11 nu1 + M12 nu2)], [-S(M11 nu1 + M12 nu2), -S(M21 nu1 + M22 nu2)]]``.
+
+    Parameters
+    ----------
+    Mp : (6, 6) array
+    nu : (6,) array
+        Body velocity ``[u, v, w, p, q, r]`` in m/s and rad/s.
+
+    Returns
+    -------
+    (6, 6) array
+    """
+    a = Mp @ nu
+    C = np.zeros((6, 6))
+    S1 = skew(a[:3])
+    C[:3, 3:] = -S1
+    C[3:, :3] = -S1
+    C[3:, 3:] = -skew(a[3:])
+    return C
+
+
+@dataclass(frozen=True)
+class Vehicle:
+    """A loaded, validated vehicle with the matrices of the model precomputed.
+
+    Attributes
+    ----------
+    name : str
+    spec : VehicleFile
+        The validated file contents.
+    M : (6, 6) array
+        Mass matrix ``M_RB + M_A``.
+    M_inv : (6, 6) array
+    D_coef : (6, 6) array
+        Quadratic damping coefficients (negative numbers, Fossen's sign).
+    """
+
+    name: str
+    spec: VehicleFile
+    M: Array = field(repr=False)
+    M_inv: Array = field(repr=False)
+    D_coef: Array = field(repr=False)
+    _M_rows: tuple = field(repr=False, compare=False, default=())
+    _Minv_rows: tuple = field(repr=False, compare=False, default=())
+    _D_entries: tuple = field(repr=False, compare=False, default=())
+
+    @classmethod
+    def from_spec(cls, spec: VehicleFile) -> Vehicle:
+        """Build from a validated `VehicleFile`."""
+        M = mass_matrix(spec)
+        M_inv = np.linalg.inv(M)
+        D = damping_coefficients(spec.damping)
+        return cls(
+            name=spec.name,
+            spec=spec,
+            M=M,
+            M_inv=M_inv,
+            D_coef=D,
+            _M_rows=tuple(tuple(row) for row in M.tolist()),
+            _Minv_rows=tuple(tuple(row) for row in M_inv.tolist()),
+            _D_entries=tuple(
+                (i, j, float(D[i, j])) for i in range(6) for j in range(6) if D[i, j] != 0
+            ),
+        )
+
+    # --- model pieces (Appendix A) ---------------------------------------------------
+    def coriolis(self, nu: Array) -> Array:
+        """``C(nu) = C_RB(nu) + C_A(nu)`` (6x6), skew-symmetric."""
+        return coriolis_matrix_of(self.M, nu)
+
+    def damping(self, nu: Array) -> Array:
+        """``D(nu) = -D_coef diag(|nu|)`` (6x6), so ``D(nu) nu`` is the damping force."""
+        return -self.D_coef * np.abs(nu)[None, :]
+
+    def restoring(self, eta: Array) -> Array:
+        """``g(eta)``, weight and buoyancy forces and moments (N, N m), Appendix A."""
+        rb = self.spec.rigid_body
+        W, B = rb.W, rb.B
+        gx = rb.r_g[0] * W - rb.r_b[0] * B
+        gy = rb.r_g[1] * W - rb.r_b[1] * B
+        gz = rb.r_g[2] * W - rb.r_b[2] * B
+        phi, theta = eta[3], eta[4]
+        cf, sf = math.cos(phi), math.sin(phi)
+        ct, st = math.cos(theta), math.sin(theta)
+        return np.array(
+            [
+                (W - B) * st,
+                -(W - B) * ct * sf,
+                -(W - B) * ct * cf,
+                -gy * ct * cf + gz * ct * sf,
+                gz * st + gx * ct * cf,
+                -gx * ct * sf - gy * st,
+            ]
+        )
+
+    def kinematics(self, eta: Array) -> Array:
+        """``J(eta)`` (6x6)."""
+        return kinematics_matrix(eta)
+
+    # --- plant, eq. (12) ---------------------------------------------------------------
+    def state_derivative(
+        self,
+        x: Array,
+        tau: Array,
+        tau_wave: Array | None = None,
+        current_ned: Array | None = None,
+        *,
+        restoring: bool = True,
+        damping: bool = True,
+    ) -> Array:
+        """Plant state derivative ``x' = f(x, tau, tau_w, v_c)`` of eq. (12).
+
+        ``eta' = J(eta) nu`` and
+        ``M nu' + C(nu_r) nu_r + D(nu_r) nu_r + g(eta) = tau + tau_w``,
+        with ``nu_r = nu - [J1(eta)^T v_c; 0]``.
+
+        Parameters
+        ----------
+        x : (12,) array
+            State ``[eta; nu]`` (m, rad, m/s, rad/s).
+        tau : (6,) array
+            Thruster forces and moments (N, N m).
+        tau_wave : (6,) array, optional
+            Wave forces and moments (N, N m); zero when omitted.
+        current_ned : (3,) array, optional
+            Earth-frame ocean current ``v_c`` (m/s); zero when omitted.
+        restoring, damping : bool
+            Switch ``g(eta)`` or ``D(nu)`` off (for tests of invariants).
+
+        Returns
+        -------
+        (12,) array
+        """
+        # Scalar arithmetic: this runs 40 times per control step, and on 6-vectors plain
+        # floats are several times faster than numpy calls.
+        _, _, _, phi, theta, psi, u, v, w, p, q, r = x.tolist()
+        cf, sf = math.cos(phi), math.sin(phi)
+        ct, st = math.cos(theta), math.sin(theta)
+        cp, sp = math.cos(psi), math.sin(psi)
+        R = (
+            (cp * ct, -sp * cf + cp * st * sf, sp * sf + cp * cf * st),
+            (sp * ct, cp * cf + sf * st * sp, -cp * sf + st * sp * cf),
+            (-st, ct * sf, ct * cf),
+        )
+        ur, vr, wr = u, v, w
+        if current_ned is not None:
+            c0, c1, c2 = float(current_ned[0]), float(current_ned[1]), float(current_ned[2])
+            ur -= R[0][0] * c0 + R[1][0] * c1 + R[2][0] * c2
+            vr -= R[0][1] * c0 + R[1][1] * c1 + R[2][1] * c2
+            wr -= R[0][2] * c0 + R[1][2] * c1 + R[2][2] * c2
+        nr = (ur, vr, wr, p, q, r)
+        Mt = self._M_rows
+        a = [sum(mi * ni for mi, ni in zip(row, nr, strict=True)) for row in Mt]
+        # C(nu_r) nu_r = [nu2 x a1 ; nu1 x a1 + nu2 x a2] with a = M nu_r, moved to the RHS
+        f = list(tau.tolist())
+        f[0] -= q * a[2] - r * a[1]
+        f[1] -= r * a[0] - p * a[2]
+        f[2] -= p * a[1] - q * a[0]
+        f[3] -= vr * a[2] - wr * a[1] + q * a[5] - r * a[4]
+        f[4] -= wr * a[0] - ur * a[2] + r * a[3] - p * a[5]
+        f[5] -= ur * a[1] - vr * a[0] + p * a[4] - q * a[3]
+        if damping:
+            sq = [abs(n) * n for n in nr]
+            for i, j, d in self._D_entries:
+                f[i] += d * sq[j]
+        if restoring:
+            for i, g in enumerate(self.restoring(x[:6]).tolist()):
+                f[i] -= g
+        if tau_wave is not None:
+            for i, tw in enumerate(tau_wave.tolist()):
+                f[i] += tw
+        out = np.empty(12)
+        out[0] = R[0][0] * u + R[0][1] * v + R[0][2] * w
+        out[1] = R[1][0] * u + R[1][1] * v + R[1][2] * w
+        out[2] = R[2][0] * u + R[2][1] * v + R[2][2] * w
+        tt = st / ct
+        out[3] = p + sf * tt * q + cf * tt * r
+        out[4] = cf * q - sf * r
+        out[5] = (sf * q + cf * r) / ct
+        for i, row in enumerate(self._Minv_rows):
+            out[6 + i] = sum(mi * fi for mi, fi in zip(row, f, strict=True))
+        return out
+
+
+def vehicle_path(name_or_path: str | Path) -> Path:
+    """Resolve a vehicle name (``naminow_d``) or a path to a vehicle TOML file."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        return p
+    return DATA_DIR / f"{name_or_path}.toml"
+
+
+def load_vehicle(name_or_path: str | Path = DEFAULT_VEHICLE) -> Vehicle:
+    """Load and validate a vehicle data file.
+
+    Parameters
+    ----------
+    name_or_path : str or Path
+        A shipped vehicle's name (``"naminow_d"``) or a path to a TOML file.
+
+    Returns
+    -------
+    Vehicle
+
+    Raises
+    ------
+    InputError
+        Missing file, TOML syntax error, missing or unknown key, non-finite or
+        non-positive value, or a mass matrix that is not positive definite.
+    """
+    path = vehicle_path(name_or_path)
+    if not path.exists():
+        raise InputError(str(path), [Problem("", "vehicle file not found")])
+    spec = validate(VehicleFile, read_toml(path), str(path))
+    return Vehicle.from_spec(spec)
