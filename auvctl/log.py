@@ -1,0 +1,323 @@
+"""HDF5 run logs (SPEC §7): `write_log` a `SimulationResult`, `read_log` it back.
+
+A log is one HDF5 file per run. Every dataset carries ``units`` and ``long_name``; the
+(n, 6) datasets carry ``columns``; ``/time`` is a dimension scale attached to the first
+axis of every time series, so generic HDF5 tools (h5py, HDFView, xarray via h5netcdf)
+show the time axis. The root attributes ``format = "auvctl-log"`` and ``schema_version``
+let `read_log` recognise its own files and refuse others with a clear message.
+
+Writing is atomic: the log is written to a temporary file in the destination folder and
+renamed over the destination only once it is complete, so an existing log of the same name
+is never damaged by a failed or interrupted write.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from auvctl import __version__
+from auvctl.controller.base import Fallback, SolveStatus
+from auvctl.errors import AuvctlError, InputError, Problem
+from auvctl.simulator import SOLVER_FIELDS, SimulationResult
+
+#: value of the root attribute ``format`` of every auvctl log
+LOG_FORMAT = "auvctl-log"
+#: schema of the logs this version writes; `read_log` reads versions up to this one
+SCHEMA_VERSION = 1
+
+ETA_COLUMNS = ("x", "y", "z", "phi", "theta", "psi")
+NU_COLUMNS = ("u", "v", "w", "p", "q", "r")
+TAU_COLUMNS = ("X", "Y", "Z", "K", "M", "N")
+ETA_UNITS = "m, m, m, rad, rad, rad"
+NU_UNITS = "m/s, m/s, m/s, rad/s, rad/s, rad/s"
+TAU_UNITS = "N, N, N, N m, N m, N m"
+
+# path -> (SimulationResult field, columns, units, long_name) of the (n, 6) series
+_SERIES: dict[str, tuple[str, tuple[str, ...], str, str]] = {
+    "state/eta": ("eta", ETA_COLUMNS, ETA_UNITS, "position and orientation eta(k), NED"),
+    "state/nu": ("nu", NU_COLUMNS, NU_UNITS, "body-fixed velocity nu(k)"),
+    "reference/desired": ("desired", ETA_COLUMNS, ETA_UNITS, "desired output y^d(k)"),
+    "reference/reachable": ("reachable", ETA_COLUMNS, ETA_UNITS,
+                            "reachable reference r(k) tracked by the MPC"),
+    "input/tau": ("tau", TAU_COLUMNS, TAU_UNITS,
+                  "input tau(k), held on [t_k, t_k+1)"),
+    "disturbance/tau_wave": ("tau_wave", TAU_COLUMNS, TAU_UNITS, "wave force at t_k"),
+    "disturbance/current_body": ("current_body", NU_COLUMNS, NU_UNITS,
+                                 "ocean current in the body frame nu_c at t_k"),
+}
+
+# per-QP field -> (units, long_name)
+_SOLVER: dict[str, tuple[str, str]] = {
+    "status": ("1", "solve status"),
+    "fallback": ("1", "fallback used instead of the solver's answer"),
+    "time": ("s", "wall time of the solve call"),
+    "iterations": ("1", "solver iterations (-1: unknown or not solved)"),
+    "objective": ("1", "optimal objective (NaN: not solved)"),
+}
+_CODES = {"status": SolveStatus, "fallback": Fallback}
+
+_ROOT_ATTRS = ("auvctl_version", "scenario", "overrides", "seed", "controller", "created",
+               "complete", "stop_reason")
+
+
+def _set_flags(ds: h5py.Dataset, enum: type) -> None:
+    # CF convention for coded values: flag_values[i] means flag_meanings.split()[i]
+    ds.attrs["flag_values"] = np.array([int(m) for m in enum], dtype=ds.dtype)
+    ds.attrs["flag_meanings"] = " ".join(m.name for m in enum)
+
+
+def _describe(ds: h5py.Dataset, units: str, long_name: str,
+              columns: tuple[str, ...] | None = None) -> None:
+    ds.attrs["units"] = units
+    ds.attrs["long_name"] = long_name
+    if columns is not None:
+        ds.attrs["columns"] = list(columns)
+
+
+def _write(f: h5py.File, res: SimulationResult) -> None:
+    meta = res.metadata
+    n = res.n
+    time = f.create_dataset("time", data=np.asarray(res.time, dtype=float))
+    _describe(time, "s", "time t_k = k Ts")
+    time.make_scale("time")
+
+    series: list[h5py.Dataset] = []
+    for path, (name, columns, units, long_name) in _SERIES.items():
+        ds = f.create_dataset(path, data=np.asarray(getattr(res, name), dtype=float))
+        _describe(ds, units, long_name, columns)
+        series.append(ds)
+
+    ds = f.create_dataset("state/degraded", data=np.asarray(res.degraded, dtype=bool))
+    _describe(ds, "1", "no plan left: the previous input was held")
+    series.append(ds)
+
+    solver = f.require_group("solver")
+    for qp, fields in res.solver.items():
+        g = solver.create_group(qp)
+        g.attrs["long_name"] = f"quadratic program {qp!r}"
+        for key in SOLVER_FIELDS:
+            ds = g.create_dataset(key, data=np.asarray(fields[key]))
+            _describe(ds, *_SOLVER[key])
+            if key in _CODES:
+                _set_flags(ds, _CODES[key])
+            series.append(ds)
+    ds = solver.create_dataset("step_time", data=np.asarray(res.step_time, dtype=float))
+    _describe(ds, "s", "controller wall time per step")
+    series.append(ds)
+
+    dnu = np.asarray(res.dnu, dtype=np.float32)
+    horizon = dnu.shape[1] if dnu.ndim == 3 else 0
+    # chunks of a few hundred steps; gzip rather than lzf so any HDF5 tool can read it
+    chunks = (max(1, min(n, 256)), max(1, horizon), 6)
+    ds = f.create_dataset(
+        "prediction/dnu", data=dnu.reshape(n, horizon, 6), chunks=chunks,
+        maxshape=(None, horizon, 6), compression="gzip", compression_opts=4, shuffle=True,
+    )
+    _describe(ds, NU_UNITS, "predicted velocity increments Delta nu(k+j|k), j = 1..N",
+              NU_COLUMNS)
+    ds.dims[1].label = "j"
+    ds.dims[2].label = "component"
+    series.append(ds)
+
+    for ds in series:
+        ds.dims[0].attach_scale(time)
+        ds.dims[0].label = "time"
+
+    a = f.attrs
+    a["format"] = LOG_FORMAT
+    a["schema_version"] = SCHEMA_VERSION
+    a["auvctl_version"] = str(meta.get("auvctl_version", __version__))
+    a["scenario"] = str(meta["scenario"])
+    a["scenario_name"] = str(meta.get("scenario_name", ""))
+    a["source"] = str(meta.get("source", ""))
+    a["overrides"] = np.array([str(o) for o in meta.get("overrides", [])],
+                              dtype=h5py.string_dtype())
+    a["seed"] = int(meta.get("seed", 0))
+    a["controller"] = str(meta.get("controller", ""))
+    a["vehicle"] = str(meta.get("vehicle", ""))
+    a["created"] = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+    a["complete"] = bool(res.complete)
+    a["stop_reason"] = str(res.stop_reason)
+
+
+def write_log(result: SimulationResult, path: str | Path) -> Path:
+    """Write a run to an HDF5 log, atomically.
+
+    Parameters
+    ----------
+    result : SimulationResult
+        A run, with ``metadata`` as filled by `auvctl.run.run_scenario` (at least the
+        resolved ``scenario`` TOML text).
+    path : str or Path
+        Destination; its folder is created if missing. An existing file of that name is
+        replaced only once the new log is complete.
+
+    Returns
+    -------
+    Path
+        The log written.
+
+    Raises
+    ------
+    AuvctlError
+        The destination cannot be written (folder not writable, disk full...).
+    """
+    if "scenario" not in result.metadata:
+        raise ValueError("result.metadata has no 'scenario' text; use auvctl.run.run_scenario")
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    except OSError as exc:
+        raise AuvctlError(f"{path}: cannot write the log: {exc.strerror or exc}") from None
+    os.close(fd)
+    tmp = Path(tmp_name)
+    try:
+        with h5py.File(tmp, "w") as f:
+            _write(f, result)
+        with open(tmp, "rb") as fh:
+            os.fsync(fh.fileno())  # the data is on disk before the rename makes it visible
+        # mkstemp makes the file private; a log gets the usual permissions
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        os.replace(tmp, path)
+    except BaseException as exc:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        if isinstance(exc, OSError):
+            raise AuvctlError(f"{path}: cannot write the log: {exc}") from None
+        raise
+    return path
+
+
+def _bad(path: Path, message: str) -> InputError:
+    return InputError(str(path), [Problem("", message)])
+
+
+def _text(v: Any) -> str:
+    return v.decode("utf-8") if isinstance(v, bytes) else str(v)
+
+
+def _read(f: h5py.File, path: Path) -> SimulationResult:
+    a = f.attrs
+    if a.get("format") is None or _text(a["format"]) != LOG_FORMAT:
+        raise _bad(path, "not an auvctl log (an HDF5 file without format = 'auvctl-log')")
+    if "schema_version" not in a:
+        raise _bad(path, "damaged log: the root attribute schema_version is missing")
+    version = int(a["schema_version"])
+    if not 1 <= version <= SCHEMA_VERSION:
+        raise _bad(path, f"log schema version {version} is not one this auvctl "
+                         f"{__version__} reads (1..{SCHEMA_VERSION}); upgrade auvctl")
+    missing = [k for k in _ROOT_ATTRS if k not in a]
+    if missing:
+        raise _bad(path, f"incomplete log: root attributes missing: {', '.join(missing)}")
+
+    def get(name: str) -> np.ndarray:
+        if name not in f or not isinstance(f[name], h5py.Dataset):
+            raise _bad(path, f"incomplete log: dataset /{name} is missing")
+        return f[name][()]
+
+    time = np.asarray(get("time"), dtype=float)
+    n = len(time)
+    arrays = {field: get(p) for p, (field, *_rest) in _SERIES.items()}
+    solver: dict[str, dict[str, np.ndarray]] = {}
+    if "solver" not in f:
+        raise _bad(path, "incomplete log: group /solver is missing")
+    for qp, g in f["solver"].items():
+        if isinstance(g, h5py.Group):
+            solver[qp] = {key: get(f"solver/{qp}/{key}") for key in SOLVER_FIELDS}
+    step_time = get("solver/step_time")
+    dnu = get("prediction/dnu")
+    degraded = np.asarray(get("state/degraded"), dtype=bool)
+
+    for name, arr in [*arrays.items(), ("step_time", step_time), ("dnu", dnu),
+                      ("degraded", degraded)]:
+        if arr.shape[:1] != (n,):
+            raise _bad(path, f"damaged log: {name} has {arr.shape[:1]} rows, /time has {n}")
+    for qp, d in solver.items():
+        for key, arr in d.items():
+            if arr.shape != (n,):
+                raise _bad(path, f"damaged log: solver/{qp}/{key} has shape {arr.shape}, "
+                                 f"expected ({n},)")
+
+    res = SimulationResult(
+        time=time, **{k: np.asarray(v, dtype=float) for k, v in arrays.items()},
+        step_time=np.asarray(step_time, dtype=float), solver=solver, dnu=dnu,
+        degraded=degraded, complete=bool(a["complete"]), stop_reason=_text(a["stop_reason"]),
+    )
+    res.metadata = _metadata(a, path)
+    return res
+
+
+def _metadata(a: h5py.AttributeManager, path: Path) -> dict[str, Any]:
+    # imported here: scenario pulls in pydantic models the writer does not need
+    from auvctl.scenario import scenario_from_text
+
+    text = _text(a["scenario"])
+    s = scenario_from_text(text, f"{path} (stored scenario)").scenario
+    overrides = a["overrides"]
+    return {
+        "auvctl_version": _text(a["auvctl_version"]),
+        "scenario": text,
+        "scenario_name": s.name,
+        "source": _text(a.get("source", str(path))),
+        "overrides": [_text(o) for o in np.atleast_1d(overrides)] if np.size(overrides) else [],
+        "seed": int(a["seed"]),
+        "controller": _text(a["controller"]),
+        "vehicle": _text(a.get("vehicle", s.vehicle)),
+        "Ts": s.simulation.Ts,
+        "limits": s.limits.model_dump(),
+        "workspace": None if s.workspace is None else s.workspace.model_dump(),
+        "complete": bool(a["complete"]),
+        "stop_reason": _text(a["stop_reason"]),
+        "created": _text(a["created"]),
+    }
+
+
+def read_log(path: str | Path) -> SimulationResult:
+    """Read an auvctl log back into named arrays.
+
+    Parameters
+    ----------
+    path : str or Path
+
+    Returns
+    -------
+    SimulationResult
+        With ``metadata`` as `auvctl.run.run_scenario` fills it (``limits``,
+        ``workspace``, ``Ts`` and ``scenario_name`` from the stored scenario), plus
+        ``complete``, ``stop_reason`` and ``created``.
+
+    Raises
+    ------
+    InputError
+        The file is missing, not HDF5, not an auvctl log, truncated or damaged, or of a
+        schema version this auvctl does not know.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise _bad(path, "log file not found")
+    if path.is_dir():
+        raise _bad(path, "is a folder, not a log file")
+    if not h5py.is_hdf5(path):
+        raise _bad(path, "not an HDF5 file (an auvctl log is written by `auvctl simulate`)")
+    try:
+        with h5py.File(path, "r") as f:
+            return _read(f, path)
+    except InputError:
+        raise
+    except (OSError, KeyError, ValueError, TypeError, RuntimeError) as exc:
+        # h5py reports truncation and damage as OSError/KeyError with HDF5's own wording
+        if "truncated file" in str(exc):
+            raise _bad(path, "truncated: the file is shorter than its HDF5 header says "
+                             "(a copy or write was cut off)") from None
+        raise _bad(path, f"cannot be read, the file is damaged (HDF5 says: {exc})") from None

@@ -1,0 +1,242 @@
+"""HDF5 logs: the schema of SPEC §7, round trip, atomic writes and bad files."""
+
+from __future__ import annotations
+
+import datetime as dt
+import math
+import os
+import shutil
+import tomllib
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+import auvctl.log as log_module
+from auvctl import __version__
+from auvctl.controller.base import Fallback, SolveStatus
+from auvctl.errors import InputError
+from auvctl.log import SCHEMA_VERSION, read_log, write_log
+from auvctl.run import run_scenario
+from auvctl.scenario import load_scenario, scenario_from_text
+from auvctl.simulator import SOLVER_FIELDS
+
+DURATION, TS = 2.0, 0.1
+ROWS = round(DURATION / TS) + 1  # t_k = k Ts for k = 0..steps (SPEC §1)
+OVERRIDES = [f"simulation.duration={DURATION}", "simulation.seed=7"]
+
+SERIES_6 = {
+    "state/eta": ("x", "y", "z", "phi", "theta", "psi"),
+    "state/nu": ("u", "v", "w", "p", "q", "r"),
+    "reference/desired": ("x", "y", "z", "phi", "theta", "psi"),
+    "reference/reachable": ("x", "y", "z", "phi", "theta", "psi"),
+    "input/tau": ("X", "Y", "Z", "K", "M", "N"),
+    "disturbance/tau_wave": ("X", "Y", "Z", "K", "M", "N"),
+    "disturbance/current_body": ("u", "v", "w", "p", "q", "r"),
+}
+
+
+@pytest.fixture(scope="module")
+def run():
+    """A short real closed-loop run of Case 2, Test 2 (with a workspace box)."""
+    return run_scenario(load_scenario("case2_test2", OVERRIDES))
+
+
+@pytest.fixture(scope="module")
+def log_path(run, tmp_path_factory) -> Path:
+    return write_log(run, tmp_path_factory.mktemp("log") / "run.h5")
+
+
+def _time_series(f: h5py.File) -> list[str]:
+    names: list[str] = []
+    f.visititems(lambda n, o: names.append(n) if isinstance(o, h5py.Dataset) else None)
+    return [n for n in names if n != "time"]
+
+
+def test_every_dataset_of_spec_7_with_its_shape(log_path, run):
+    horizon = tomllib.loads(run.metadata["scenario"])["controller"]["N"]
+    with h5py.File(log_path) as f:
+        assert f["time"].shape == (ROWS,)
+        for name in SERIES_6:
+            assert f[name].shape == (ROWS, 6), name
+        assert f["state/degraded"].shape == (ROWS,)
+        assert f["prediction/dnu"].shape == (ROWS, horizon, 6)
+        assert set(f["solver"]) == {"governor", "mpc", "step_time"}
+        for qp in ("governor", "mpc"):
+            for key in SOLVER_FIELDS:
+                assert f[f"solver/{qp}/{key}"].shape == (ROWS,)
+        assert f["solver/step_time"].shape == (ROWS,)
+        np.testing.assert_allclose(f["time"][()], TS * np.arange(ROWS), rtol=0, atol=1e-12)
+
+
+def test_every_dataset_has_units_long_name_and_the_time_scale(log_path):
+    with h5py.File(log_path) as f:
+        assert f["time"].is_scale
+        assert f["time"].attrs["units"] == "s"
+        for name in _time_series(f):
+            ds = f[name]
+            assert ds.attrs["units"], name
+            assert ds.attrs["long_name"], name
+            assert len(ds.dims[0]) == 1 and ds.dims[0][0] == f["time"], name
+        for name, columns in SERIES_6.items():
+            assert tuple(f[name].attrs["columns"]) == columns
+        # one unit per column, and the position/force columns carry the SI units
+        assert f["state/eta"].attrs["units"].split(", ") == ["m"] * 3 + ["rad"] * 3
+        assert f["input/tau"].attrs["units"].split(", ") == ["N"] * 3 + ["N m"] * 3
+        assert f["solver/mpc/time"].attrs["units"] == "s"
+
+
+def test_status_and_fallback_codes_are_named_like_the_enums(log_path):
+    with h5py.File(log_path) as f:
+        for key, enum in (("status", SolveStatus), ("fallback", Fallback)):
+            ds = f[f"solver/mpc/{key}"]
+            names = dict(zip(ds.attrs["flag_values"].tolist(),
+                             ds.attrs["flag_meanings"].split(), strict=True))
+            assert names == {int(m): m.name for m in enum}
+
+
+def test_prediction_is_chunked_and_compressed(log_path):
+    with h5py.File(log_path) as f:
+        ds = f["prediction/dnu"]
+        assert ds.compression in ("gzip", "lzf")
+        assert ds.chunks is not None
+
+
+def test_root_attributes(log_path, run):
+    with h5py.File(log_path) as f:
+        a = f.attrs
+        assert a["format"] == "auvctl-log"
+        assert a["schema_version"] == SCHEMA_VERSION
+        assert a["auvctl_version"] == __version__
+        assert list(a["overrides"]) == OVERRIDES
+        assert a["seed"] == 7
+        assert a["controller"] == "velocity"
+        assert bool(a["complete"]) is True
+        assert a["stop_reason"] == ""
+        created = dt.datetime.fromisoformat(a["created"])
+        assert abs((dt.datetime.now(dt.UTC) - created).total_seconds()) < 3600
+        # the stored scenario is the resolved one: overrides applied, defaults filled in
+        stored = tomllib.loads(a["scenario"])
+        assert stored["simulation"]["duration"] == DURATION
+        assert stored["simulation"]["seed"] == 7
+        assert stored["workspace"] == {"x": 16.0, "y": 25.0}
+        assert stored["controller"]["Nu"] == 5  # a default, not in the shipped file
+
+
+def test_read_log_gives_back_the_arrays_and_the_run_metadata(log_path, run):
+    back = read_log(log_path)
+    for name in ("time", "eta", "nu", "tau", "desired", "reachable", "tau_wave",
+                 "current_body", "step_time", "degraded"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(run, name), err_msg=name)
+    np.testing.assert_array_equal(back.dnu, run.dnu)
+    assert set(back.solver) == set(run.solver)
+    for qp in run.solver:
+        for key in SOLVER_FIELDS:
+            np.testing.assert_array_equal(back.solver[qp][key], run.solver[qp][key])
+    assert back.fallback_count() == run.fallback_count()
+    for key, value in run.metadata.items():
+        assert back.metadata[key] == value, key
+    assert back.metadata["workspace"] == {"x": 16.0, "y": 25.0, "z": None}
+    assert back.complete and back.metadata["complete"] and back.stop_reason == ""
+
+
+def test_stored_scenario_text_reproduces_the_run(log_path, run):
+    stored = read_log(log_path).metadata["scenario"]
+    again = run_scenario(scenario_from_text(stored))
+    np.testing.assert_array_equal(again.eta, run.eta)
+    np.testing.assert_array_equal(again.tau, run.tau)
+    np.testing.assert_array_equal(again.tau_wave, run.tau_wave)
+
+
+def test_partial_run_round_trips_with_its_stop_reason(run, tmp_path):
+    partial = read_log(write_log(run, tmp_path / "full.h5"))
+    partial.truncate(5)
+    partial.complete, partial.stop_reason = False, "|theta| reached pi/2 at t = 0.500 s"
+    back = read_log(write_log(partial, tmp_path / "partial.h5"))
+    assert back.n == 5 and not back.complete
+    assert back.stop_reason == "|theta| reached pi/2 at t = 0.500 s"
+    assert back.metadata["complete"] is False
+    np.testing.assert_array_equal(back.eta, run.eta[:5])
+
+
+def test_empty_run_and_no_overrides_round_trip(run, tmp_path):
+    empty = read_log(write_log(run, tmp_path / "full.h5"))
+    empty.truncate(0)
+    empty.metadata["overrides"] = []
+    empty.complete, empty.stop_reason = False, "interrupted at t = 0.000 s"
+    back = read_log(write_log(empty, tmp_path / "empty.h5"))
+    assert back.n == 0 and back.dnu.shape == (0, run.dnu.shape[1], 6)
+    assert back.metadata["overrides"] == []
+
+
+def test_failed_write_leaves_the_existing_file_untouched_and_no_temp_file(
+    run, tmp_path, monkeypatch
+):
+    target = write_log(run, tmp_path / "run.h5")
+    before = target.read_bytes()
+
+    def broken(f, res):
+        f.create_dataset("time", data=np.zeros(3))
+        raise KeyboardInterrupt  # Ctrl-C in the middle of a write
+
+    monkeypatch.setattr(log_module, "_write", broken)
+    with pytest.raises(KeyboardInterrupt):
+        write_log(run, target)
+    assert target.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.h5"]
+    read_log(target)  # still a good log
+
+
+def test_unwritable_folder_is_a_clear_error(run, tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    with pytest.raises(log_module.AuvctlError, match="cannot write the log"):
+        write_log(run, blocker / "run.h5")
+
+
+def _problem(path: Path) -> str:
+    with pytest.raises(InputError) as info:
+        read_log(path)
+    assert info.value.source == str(path)
+    return str(info.value)
+
+
+def test_bad_files_are_input_errors_with_a_clear_message(log_path, tmp_path):
+    assert "not found" in _problem(tmp_path / "missing.h5")
+    assert "folder" in _problem(tmp_path)
+
+    text = tmp_path / "notes.h5"
+    text.write_text("x = 1\n")
+    assert "not an HDF5 file" in _problem(text)
+
+    other = tmp_path / "other.h5"
+    with h5py.File(other, "w") as f:
+        f["data"] = np.arange(3)
+    assert "not an auvctl log" in _problem(other)
+
+    future = tmp_path / "future.h5"
+    shutil.copy(log_path, future)
+    with h5py.File(future, "a") as f:
+        f.attrs["schema_version"] = SCHEMA_VERSION + 1
+    assert f"schema version {SCHEMA_VERSION + 1}" in _problem(future)
+
+    gutted = tmp_path / "gutted.h5"
+    shutil.copy(log_path, gutted)
+    with h5py.File(gutted, "a") as f:
+        del f["state/nu"]
+    assert "/state/nu is missing" in _problem(gutted)
+
+
+@pytest.mark.parametrize("fraction", [0.05, 0.5, 0.99])
+def test_truncated_log_is_an_input_error(log_path, tmp_path, fraction):
+    data = log_path.read_bytes()
+    cut = tmp_path / "cut.h5"
+    cut.write_bytes(data[: math.floor(len(data) * fraction)])
+    assert "truncated" in _problem(cut)
+
+
+def test_log_gets_ordinary_file_permissions(log_path):
+    umask = os.umask(0)
+    os.umask(umask)
+    assert log_path.stat().st_mode & 0o777 == 0o666 & ~umask
