@@ -1,0 +1,147 @@
+"""Summary metrics against hand-made runs with answers worked out by hand."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from auvctl.metrics import DOCKING_WINDOW, summarize, summary_rows, tracking_rows
+from auvctl.simulator import SimulationResult
+
+LIMITS = {"tau_max": [600.0, 600.0, 600.0, 300.0, 300.0, 300.0],
+          "velocity_max": [1.5, 1.0, 0.5], "theta_max": 1.0}
+
+
+def make(n: int, Ts: float = 1.0, workspace=None) -> SimulationResult:
+    """A run of ``n`` rows at rest on a constant reference, inside every bound."""
+    res = SimulationResult.allocate(n, 3, ("governor", "mpc"))
+    res.time = Ts * np.arange(n)
+    for name in ("eta", "nu", "tau", "desired", "reachable", "tau_wave", "current_body"):
+        setattr(res, name, np.zeros((n, 6)))
+    res.step_time = np.full(n, 0.02)
+    res.metadata = {"limits": LIMITS, "workspace": workspace}
+    return res
+
+
+def test_tracking_rows_are_those_where_the_reference_changed():
+    d = np.zeros((6, 6))
+    d[2:4, 0] = [1.0, 2.0]  # moves at rows 2 and 3, jumps back at row 4
+    np.testing.assert_array_equal(tracking_rows(d), [False, False, True, True, True, False])
+
+
+def test_rms_position_error_only_while_the_reference_moves():
+    res = make(20)
+    res.desired[1:6, 1] = np.arange(1, 6)  # y^d moves on rows 1..5, then holds 5
+    res.desired[6:, 1] = 5.0
+    res.eta[:, :3] = [100.0, 100.0, 100.0]  # huge error everywhere else...
+    res.eta[1:6, :3] = res.desired[1:6, :3] + [3.0, 4.0, 0.0]  # ...a 3-4-5 one while moving
+    s = summarize(res)
+    assert s["tracking_steps"] == 5
+    assert s["rms_error_x"] == pytest.approx(3.0)
+    assert s["rms_error_y"] == pytest.approx(4.0)
+    assert s["rms_error_z"] == pytest.approx(0.0)
+    assert s["rms_error"] == pytest.approx(5.0)
+
+
+def test_rms_of_alternating_errors():
+    res = make(5)
+    res.desired[:, 0] = np.arange(5)  # moving on rows 1..4
+    res.eta[1:, 0] = res.desired[1:, 0] + [1.0, -1.0, 3.0, -3.0]
+    # sqrt((1 + 1 + 9 + 9) / 4) = sqrt(5)
+    assert summarize(res)["rms_error_x"] == pytest.approx(math.sqrt(5.0))
+
+
+def test_constant_reference_has_no_tracking_error():
+    s = summarize(make(10))
+    assert s["tracking_steps"] == 0 and math.isnan(s["rms_error"])
+
+
+def test_docking_error_is_the_mean_over_the_final_30_s_with_wrapped_angles():
+    res = make(101, Ts=1.0)  # t = 0..100 s: the window is t >= 70, 31 rows
+    late = res.time >= res.time[-1] - DOCKING_WINDOW
+    assert late.sum() == 31
+    res.eta[:, 0] = 5.0
+    res.eta[late, 0] = np.where(np.arange(31) % 2 == 0, 0.2, -0.2)  # |e| = 0.2 throughout
+    res.eta[:, 5] = math.pi - 0.05
+    res.desired[:, 5] = -math.pi + 0.05  # 0.1 rad apart across the +-pi seam
+    s = summarize(res)
+    assert s["docking_error_x"] == pytest.approx(0.2)
+    assert s["docking_error_psi"] == pytest.approx(0.1)
+    assert s["docking_error_y"] == 0.0
+
+
+def test_no_violation_inside_the_bounds():
+    res = make(10, workspace={"x": 16.0, "y": 25.0, "z": None})
+    res.tau[:] = [600.0, -600.0, 0.0, 300.0, 0.0, -300.0]  # on the bound is within
+    res.nu[:, :3] = [-1.5, 1.0, 0.5]
+    res.eta[:, :3] = [16.0, -25.0, 1e3]  # z is unbounded
+    s = summarize(res)
+    for key in ("tau_force", "tau_moment", "velocity", "theta", "workspace"):
+        assert s[f"violation_{key}"] == 0.0, key
+
+
+def test_largest_violation_per_bound():
+    res = make(10, workspace={"x": 16.0, "y": [-5.0, 25.0], "z": None})
+    res.tau[3, 0] = 650.0  # 50 N over
+    res.tau[4, 1] = -610.0
+    res.tau[5, 5] = -320.0  # 20 N m over
+    res.nu[2, 1] = 1.2  # 0.2 m/s over on v
+    res.nu[3, 2] = -0.55
+    res.eta[6, 4] = -1.1  # 0.1 rad over
+    res.eta[7, :3] = [16.5, 0.0, 0.0]  # 0.5 m past x = 16
+    res.eta[8, :3] = [0.0, -6.0, 0.0]  # 1 m past y = -5
+    s = summarize(res)
+    assert s["violation_tau_force"] == pytest.approx(50.0)
+    assert s["violation_tau_moment"] == pytest.approx(20.0)
+    assert s["violation_velocity"] == pytest.approx(0.2)
+    assert s["violation_theta"] == pytest.approx(0.1)
+    assert s["violation_workspace"] == pytest.approx(1.0)
+
+
+def test_no_workspace_box_is_not_applicable():
+    assert math.isnan(summarize(make(5))["violation_workspace"])
+
+
+def test_fallback_and_degraded_counts():
+    res = make(10)
+    res.solver["mpc"]["fallback"][[2, 3, 7]] = [1, 2, 3]
+    res.solver["governor"]["fallback"][5] = 4
+    res.degraded[[7, 8]] = True
+    s = summarize(res)
+    assert (s["fallbacks_mpc"], s["fallbacks_governor"], s["fallbacks"]) == (3, 1, 4)
+    assert s["degraded_steps"] == 2
+
+
+def test_step_time_median_and_p99_in_ms():
+    res = make(100)
+    res.step_time = np.arange(1, 101) * 1e-3  # 1..100 ms
+    s = summarize(res)
+    assert s["step_time_median"] == pytest.approx(50.5)
+    # linear interpolation at rank 0.99 * 99 = 98.01 between 99 and 100 ms
+    assert s["step_time_p99"] == pytest.approx(99.01)
+
+
+def test_nan_rows_of_a_partial_run_are_ignored():
+    res = make(10)
+    res.desired[:, 0] = np.arange(10)
+    res.eta[:, 0] = res.desired[:, 0] + 2.0
+    res.eta[9] = np.nan
+    res.tau[9] = np.nan
+    s = summarize(res)
+    assert s["tracking_steps"] == 8
+    assert s["rms_error_x"] == pytest.approx(2.0)
+    assert s["violation_tau_force"] == 0.0
+
+
+def test_summary_rows_for_a_table():
+    res = make(10)
+    res.solver["mpc"]["fallback"][0] = 1
+    rows = summary_rows(summarize(res))
+    by_label = {label.strip(): (value, unit) for label, value, unit in rows}
+    assert by_label["RMS position error while tracking"] == ("—", "m")
+    assert by_label["fallback steps, mpc"] == ("1", "")
+    assert by_label["controller step time, median"] == ("20", "ms")
+    labels = [r[0].strip() for r in rows]
+    assert labels.index("fallback steps, all QPs") < labels.index("fallback steps, mpc")
