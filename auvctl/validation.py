@@ -67,6 +67,22 @@ def parse_toml(text: str, source: str) -> dict[str, Any]:
         raise InputError(source, [Problem("", f"TOML syntax error at {where}{reason}")]) from None
 
 
+class KeyedValueError(ValueError):
+    """A model validator's error that belongs to one key of the model, not to the whole
+    table (e.g. a mass matrix that is not positive definite because of ``rigid_body``).
+
+    Parameters
+    ----------
+    key : str
+        Dotted key relative to the validated model.
+    message : str
+    """
+
+    def __init__(self, key: str, message: str):
+        super().__init__(message)
+        self.key = key
+
+
 def _loc_to_key(loc: tuple[Any, ...]) -> str:
     key = ""
     for part in loc:
@@ -79,7 +95,29 @@ def _loc_to_key(loc: tuple[Any, ...]) -> str:
     return key
 
 
-def problems_from(exc: ValidationError, prefix: str = "") -> list[Problem]:
+def _input_loc(loc: tuple[Any, ...], data: Any, missing: bool) -> tuple[Any, ...]:
+    """The parts of a pydantic error location that are keys of the input ``data``.
+
+    Pydantic puts the member of a union it tried into the location (``float``,
+    ``list[float]``, the discriminator value ``spiral``); those are not keys of the file.
+    Walking the input tells them apart: a key is present in its table, except the last
+    part of a ``missing`` error.
+    """
+    out: list[Any] = []
+    node = data
+    for i, part in enumerate(loc):
+        if isinstance(part, int):
+            out.append(part)
+            node = node[part] if isinstance(node, list) and -len(node) <= part < len(node) else None
+        elif isinstance(node, dict) and part in node:
+            out.append(part)
+            node = node[part]
+        elif isinstance(node, dict) and missing and i == len(loc) - 1:
+            out.append(part)
+    return tuple(out)
+
+
+def problems_from(exc: ValidationError, prefix: str = "", data: Any = None) -> list[Problem]:
     """Turn a pydantic error into one `Problem` per failing key.
 
     Parameters
@@ -87,15 +125,26 @@ def problems_from(exc: ValidationError, prefix: str = "") -> list[Problem]:
     exc : pydantic.ValidationError
     prefix : str
         Dotted path the validated object lives at.
+    data : dict, optional
+        The validated input; when given, union-member tags are dropped from the keys and the
+        errors of the members of one union are merged into one problem.
 
     Returns
     -------
     list of Problem
     """
-    out = []
+    messages: dict[str, list[str]] = {}
     for err in exc.errors(include_url=False):
-        loc = tuple(p for p in err["loc"] if not (isinstance(p, str) and "[" in p and "]" in p))
+        if data is None:
+            loc = tuple(
+                p for p in err["loc"] if not (isinstance(p, str) and "[" in p and "]" in p)
+            )
+        else:
+            loc = _input_loc(err["loc"], data, err["type"] == "missing")
         key = _loc_to_key(loc)
+        cause = err.get("ctx", {}).get("error")
+        if isinstance(cause, KeyedValueError):
+            key = f"{key}.{cause.key}" if key else cause.key
         if prefix:
             key = f"{prefix}.{key}" if key else prefix
         msg = err["msg"]
@@ -104,8 +153,11 @@ def problems_from(exc: ValidationError, prefix: str = "") -> list[Problem]:
         elif err["type"] == "missing":
             msg = "required key is missing"
         msg = msg.removeprefix("Value error, ")
-        out.append(Problem(key, msg))
-    return out
+        seen = messages.setdefault(key, [])
+        if msg not in seen:
+            seen.append(msg)
+    # several errors at one key come from the members of a union: any one would do
+    return [Problem(key, "; or ".join(msgs)) for key, msgs in messages.items()]
 
 
 def validate(model: type[M], data: dict[str, Any], source: str) -> M:
@@ -130,7 +182,7 @@ def validate(model: type[M], data: dict[str, Any], source: str) -> M:
     try:
         return model.model_validate(data)
     except ValidationError as exc:
-        raise InputError(source, problems_from(exc)) from None
+        raise InputError(source, problems_from(exc, data=data)) from None
 
 
 def check_finite(values: Any, what: str) -> None:
