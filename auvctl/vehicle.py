@@ -18,7 +18,7 @@ from pydantic import Field, PositiveFloat, model_validator
 
 from auvctl.errors import InputError, Problem
 from auvctl.kinematics import Array, kinematics_matrix, skew
-from auvctl.validation import StrictModel, read_toml, validate
+from auvctl.validation import KeyedValueError, StrictModel, read_toml, validate
 
 DATA_DIR = Path(__file__).parent / "data"
 DEFAULT_VEHICLE = "naminow_d"
@@ -81,13 +81,25 @@ class VehicleFile(StrictModel):
     @model_validator(mode="after")
     def _mass_matrix_positive_definite(self) -> VehicleFile:
         M = mass_matrix(self)
-        if not np.allclose(M, M.T, rtol=0, atol=1e-9):
-            raise ValueError("the mass matrix M = M_RB + M_A is not symmetric")
-        eig = np.linalg.eigvalsh(0.5 * (M + M.T))
-        if eig.min() <= 0:
-            raise ValueError(
-                f"the mass matrix M = M_RB + M_A is not positive definite "
-                f"(smallest eigenvalue {eig.min():.4g})"
+        MA = added_mass(self.added_mass)
+        if not np.allclose(MA, MA.T, rtol=0, atol=1e-9):
+            raise KeyedValueError("added_mass", "the added-mass matrix M_A is not symmetric")
+        eig = np.linalg.eigvalsh(M).min()
+        if eig <= 0:
+            # Name the table to look at. The added mass of an ideal fluid is positive
+            # semi-definite; if M_A is, the rigid body is what M cannot carry (M_RB alone
+            # need not be definite: the Naminow-D's is not, with I_yy < m x_g^2).
+            ma_ok = np.linalg.eigvalsh(MA).min() >= 0
+            key = "rigid_body" if ma_ok else "added_mass"
+            hint = (
+                "m, r_g and the inertias do not fit together (is r_g too far from the origin?)"
+                if ma_ok
+                else "M_A is not positive semi-definite (Fossen's sign: X_udot < 0)"
+            )
+            raise KeyedValueError(
+                key,
+                f"the mass matrix M = M_RB + M_A is not positive definite (smallest "
+                f"eigenvalue {eig:.4g}): {hint}",
             )
         return self
 
