@@ -1,0 +1,617 @@
+"""The ``auvctl`` command line: simulate, validate, plot and sweep.
+
+Exit codes: 0 success; 1 a run stopped early (diverged) or a sweep run failed; 2 a user
+error (bad scenario, missing or bad file, bad option), reported as one message without a
+traceback; 130 interrupted by Ctrl-C (the partial log is kept).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import sys
+import time
+import warnings
+from collections import Counter
+from collections.abc import Iterator
+from enum import StrEnum
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.markup import escape
+from rich.progress import (
+    BarColumn,
+    Progress,
+    TaskProgressColumn,
+    TextColumn,
+    TimeRemainingColumn,
+)
+from rich.table import Table
+
+from auvctl import __version__
+from auvctl.errors import AuvctlError
+
+#: exit codes (also in the module docstring and the README)
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+
+
+
+def _paragraphs(*texts: str) -> str:
+    # rich help keeps single newlines, so each paragraph is one string
+    return "\n\n".join(texts)
+
+
+app = typer.Typer(
+    name="auvctl",
+    help=_paragraphs(
+        "Simulate the Naminow-D AUV under the velocity-form LPV-MPC, plot the paper's "
+        "figures and sweep parameters.",
+        "Exit codes: 0 success; 1 a run diverged or a sweep run failed; 2 bad input "
+        "(one message, no traceback); 130 interrupted (partial results kept).",
+    ),
+    no_args_is_help=True,
+    add_completion=False,
+    rich_markup_mode="rich",
+    pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+
+out = Console(highlight=False)
+# messages are never wrapped: a path or key split over two lines cannot be copied
+err = Console(stderr=True, highlight=False, soft_wrap=True)
+
+
+# ---------------------------------------------------------------------------------------
+# shared helpers
+
+
+@contextlib.contextmanager
+def user_errors() -> Iterator[None]:
+    """Turn an `AuvctlError` into one message on stderr and exit code 2."""
+    try:
+        yield
+    except AuvctlError as exc:
+        fail(str(exc))
+
+
+def fail(message: str, code: int = EXIT_USAGE) -> None:
+    """Print ``error: message`` in red on stderr and exit with ``code``."""
+    err.print(f"[bold red]error:[/] {escape(message)}")
+    raise typer.Exit(code)
+
+
+def warn(message: str) -> None:
+    """Print a warning in yellow on stderr."""
+    err.print(f"[yellow]warning: {escape(message)}[/]")
+
+
+def split_list(text: str) -> list[str]:
+    """Split ``a,b,[c,d]`` at the commas outside brackets and quotes: ``a``, ``b``,
+    ``[c,d]`` (so vector values can be given to ``--values``)."""
+    items, depth, quote, cur = [], 0, "", []
+    for ch in text:
+        if quote:
+            quote = "" if ch == quote else quote
+        elif ch in "\"'":
+            quote = ch
+        elif ch in "[{":
+            depth += 1
+        elif ch in "]}":
+            depth -= 1
+        elif ch == "," and depth == 0:
+            items.append("".join(cur).strip())
+            cur = []
+            continue
+        cur.append(ch)
+    items.append("".join(cur).strip())
+    return [i for i in items if i]
+
+
+def _version(value: bool) -> None:
+    if value:
+        out.print(f"auvctl {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: Annotated[
+        bool,
+        typer.Option("--version", callback=_version, is_eager=True,
+                     help="Print the version and exit."),
+    ] = False,
+) -> None:
+    """Options of ``auvctl`` itself (``--version``)."""
+
+
+SetOption = Annotated[
+    list[str] | None,
+    typer.Option("--set", "-s", metavar="KEY=VALUE",
+                 help="Override a scenario key (dotted key, TOML value), repeatable: "
+                      "--set controller.R=0.5 --set disturbance.waves.enabled=false"),
+]
+
+
+# ---------------------------------------------------------------------------------------
+# simulate
+
+
+class _Reporter:
+    """Progress of a run: a live rich bar on a terminal, a line every 10 % otherwise."""
+
+    def __init__(self, name: str, steps: int, Ts: float, quiet: bool):
+        self.steps, self.Ts, self.quiet = steps, Ts, quiet
+        self.duration = steps * Ts
+        self.live = err.is_terminal and not quiet
+        self.t0 = time.perf_counter()
+        self.last = 0.0
+        self.next_line = 0.0  # the first line says the control loop has started
+        self.progress: Progress | None = None
+        if self.live:
+            self.progress = Progress(
+                TextColumn("[bold]{task.description}"),
+                BarColumn(),
+                TaskProgressColumn(),
+                TextColumn("t = {task.fields[t]:.1f} / {task.fields[duration]:g} s"),
+                TextColumn("{task.fields[rate]:.0f} steps/s"),
+                TextColumn("ETA"),
+                TimeRemainingColumn(),
+                TextColumn("solve {task.fields[solve]:.1f} ms"),
+                console=err,
+            )
+            self.task = self.progress.add_task(name, total=steps + 1, t=0.0,
+                                               duration=self.duration, rate=0.0, solve=0.0)
+
+    def __enter__(self) -> _Reporter:
+        self.t0 = time.perf_counter()
+        if self.progress is not None:
+            self.progress.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.progress is not None:
+            self.progress.stop()
+
+    def __call__(self, k: int, n: int, t: float, step: Any, seconds: float) -> None:
+        if self.quiet:
+            return
+        now = time.perf_counter()
+        done = k + 1
+        rate = done / max(now - self.t0, 1e-9)
+        solve_ms = 1e3 * sum(rec.time for rec in step.solves.values())
+        if self.progress is not None:
+            # redrawing costs time; ~20 updates a second are enough to read
+            if now - self.last >= 0.05 or done == n:
+                self.last = now
+                self.progress.update(self.task, completed=done, t=t, rate=rate,
+                                     solve=solve_ms)
+        elif done / n >= self.next_line or done == n:
+            self.next_line += 0.1
+            eta = (n - done) / rate
+            err.print(f"  t = {t:.1f} / {self.duration:g} s  {100 * done / n:3.0f} %  "
+                      f"{rate:.0f} steps/s  ETA {eta:.0f} s  solve {solve_ms:.1f} ms")
+
+
+def _print_summary(result: Any, log: Path) -> None:
+    from auvctl.metrics import summarize, summary_rows
+
+    table = Table(title=f"{result.metadata.get('scenario_name', '')}: summary",
+                  title_justify="left")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    table.add_column("unit")
+    for label, value, unit in summary_rows(summarize(result)):
+        table.add_row(escape(label), value, unit)
+    out.print(table)
+    out.print(f"log written to [bold]{escape(str(log))}[/]", soft_wrap=True)
+
+
+def _check_writable(path: Path) -> None:
+    """Fail now, not after a long run, when the log cannot be written."""
+    folder = path.parent
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        fail(f"{folder}: cannot create the output folder ({exc.strerror or exc})")
+    if not os.access(folder, os.W_OK):
+        fail(f"{folder}: the output folder is not writable")
+    if path.is_dir():
+        fail(f"{path}: is a folder; give a file name for the log")
+
+
+def _output_path(output: Path | None, name: str, from_log: Path | None) -> Path:
+    if output is not None and output.is_dir():
+        return output / f"{name}.h5"
+    if output is not None:
+        return output
+    path = Path("outputs") / f"{name}.h5"
+    if from_log is not None and path.resolve() == from_log.resolve():
+        path = path.with_name(f"{name}-rerun.h5")  # never overwrite the log being re-run
+    return path
+
+
+def _load(scenario: str | None, overrides: list[str], from_log: Path | None) -> Any:
+    from auvctl.scenario import load_scenario, scenario_from_dict
+    from auvctl.validation import parse_toml
+
+    if from_log is not None:
+        from auvctl.log import read_log
+
+        text = read_log(from_log).metadata["scenario"]
+        source = f"{from_log} (stored scenario)"
+        loaded = scenario_from_dict(parse_toml(text, source), source, overrides)
+        loaded.source = str(from_log)
+        return loaded
+    return load_scenario(str(scenario), overrides)
+
+
+@app.command(
+    help=_paragraphs(
+        "Simulate one scenario, print a summary and write the HDF5 log.",
+        "Exit code 0 when the run completes; 1 when it stops early (diverged: the partial "
+        "log is still written, with complete = false); 2 on bad input; 130 on Ctrl-C "
+        "(the partial log is kept).",
+    ),
+    epilog="[bold]Examples[/]\n\n"
+    "auvctl simulate case2_test2\n\n"
+    "auvctl simulate scenarios/case1_spiral.toml -o outputs/spiral.h5\n\n"
+    "auvctl simulate case1_spiral --set controller.type=baseline --set controller.R=0.5\n\n"
+    "auvctl simulate case2_test1 --set simulation.duration=30 --seed 3 --quiet\n\n"
+    "auvctl simulate --from outputs/case2_test2.h5   (re-run a log's stored scenario)",
+)
+def simulate(
+    scenario: Annotated[
+        str | None,
+        typer.Argument(metavar="SCENARIO",
+                       help="Scenario TOML file, or the name of a shipped scenario "
+                            "(case1_spiral, case1_baseline, case2_test1, case2_test2).",
+                       show_default=False),
+    ] = None,
+    set_: SetOption = None,
+    output: Annotated[
+        Path | None,
+        typer.Option("--output", "-o", help="Log file to write (a folder: "
+                     "<folder>/<scenario name>.h5). Default: outputs/<scenario name>.h5.",
+                     show_default=False),
+    ] = None,
+    seed: Annotated[
+        int | None,
+        typer.Option("--seed", help="Seed of the wave disturbance (same as "
+                     "--set simulation.seed=N).", show_default=False),
+    ] = None,
+    from_log: Annotated[
+        Path | None,
+        typer.Option("--from", help="Re-run the scenario stored in this log (further "
+                     "--set apply on top).", show_default=False),
+    ] = None,
+    quiet: Annotated[
+        bool, typer.Option("--quiet", "-q", help="No progress bar and no summary table.")
+    ] = False,
+) -> None:
+    """Simulate one scenario, print a summary and write the HDF5 log."""
+    if (scenario is None) == (from_log is None):
+        raise typer.BadParameter("give a SCENARIO or --from LOG.h5 (one of them)",
+                                 param_hint="SCENARIO")
+    overrides = list(set_ or []) + ([f"simulation.seed={seed}"] if seed is not None else [])
+    with user_errors():
+        from auvctl.log import write_log
+        from auvctl.run import run_scenario
+
+        loaded = _load(scenario, overrides, from_log)
+        for w in loaded.warnings:
+            warn(f"{loaded.source}: {w}")
+        s = loaded.scenario
+        path = _output_path(output, s.name, from_log)
+        _check_writable(path)
+        if not quiet:
+            err.print(f"simulating [bold]{escape(s.name)}[/] ({s.controller.type} "
+                      f"controller, {s.simulation.duration:g} s, {s.simulation.steps} steps)")
+        try:
+            with warnings.catch_warnings(record=True) as caught, \
+                    _Reporter(s.name, s.simulation.steps, s.simulation.Ts, quiet) as report:
+                warnings.simplefilter("always")
+                result = run_scenario(loaded, on_step=report)
+        except KeyboardInterrupt:
+            fail("interrupted before the first step; no log written", EXIT_INTERRUPTED)
+        _report_warnings(caught)
+        try:
+            write_log(result, path)
+        except KeyboardInterrupt:
+            fail(f"interrupted while writing the log; {path} was not written "
+                 "(an existing file of that name is unchanged)", EXIT_INTERRUPTED)
+    if result.stop_reason.startswith("interrupted"):
+        err.print(f"[yellow]{escape(result.stop_reason)}: partial log "
+                  f"({result.n} rows, complete = false) written to {escape(str(path))}[/]")
+        raise typer.Exit(EXIT_INTERRUPTED)
+    if not quiet:
+        _print_summary(result, path)
+    if not result.complete:
+        fail(f"the run stopped early: {result.stop_reason}; partial log ({result.n} rows, "
+             f"complete = false) written to {path}", EXIT_FAILED)
+
+
+def _report_warnings(caught: list[warnings.WarningMessage]) -> None:
+    # a solver warning may come every step: say each once, with its count
+    counts = Counter(f"{w.category.__name__}: {w.message}" for w in caught)
+    for msg, n in counts.items():
+        warn(msg + (f" ({n} times)" if n > 1 else ""))
+
+
+# ---------------------------------------------------------------------------------------
+# validate
+
+
+@app.command(
+    help=_paragraphs(
+        "Check a scenario and its vehicle file, listing every problem with its key path.",
+        "Exit code 0 when valid (with a short summary), 2 when not.",
+    ),
+    epilog="[bold]Examples[/]\n\n"
+    "auvctl validate scenarios/case1_spiral.toml\n\n"
+    "auvctl validate case2_test2 --set controller.N=30 --set workspace.x=10",
+)
+def validate(
+    scenario: Annotated[
+        str, typer.Argument(metavar="SCENARIO", help="Scenario TOML file or shipped name.")
+    ],
+    set_: SetOption = None,
+) -> None:
+    """Check a scenario and its vehicle file."""
+    with user_errors():
+        from auvctl.scenario import load_scenario
+        from auvctl.vehicle import load_vehicle
+
+        loaded = load_scenario(scenario, list(set_ or []))
+        vehicle = load_vehicle(loaded.scenario.vehicle)
+    for w in loaded.warnings:
+        warn(f"{loaded.source}: {w}")
+    s = loaded.scenario
+    c, sim = s.controller, s.simulation
+    ws = "none" if s.workspace is None else ", ".join(
+        f"{a} in [{lo:g}, {hi:g}] m" for a, lo, hi in zip(("x", "y", "z"), *s.workspace.bounds(),
+                                                          strict=True) if math.isfinite(hi))
+    dist = s.disturbance
+    table = Table(show_header=False, box=None, pad_edge=False)
+    table.add_column(style="bold")
+    table.add_column()
+    for k, v in (
+        ("scenario", f"{s.name} ({loaded.source})"),
+        ("vehicle", vehicle.name),
+        ("reference", s.reference.type + (", then docking" if s.reference.docking else "")),
+        ("simulation", f"{sim.duration:g} s at Ts = {sim.Ts:g} s ({sim.steps} steps), "
+                       f"{sim.substeps} RK4 sub-steps, seed {sim.seed}"),
+        ("controller", f"{c.type}, N = {c.N}, Nu = {c.Nu}"),
+        ("workspace", ws or "none"),
+        ("disturbance", f"current {'on' if dist.current.enabled else 'off'}, "
+                        f"waves {'on' if dist.waves.enabled else 'off'}"),
+        ("overrides", ", ".join(loaded.overrides) or "none"),
+    ):
+        table.add_row(k, escape(v))
+    out.print("[green]valid[/]")
+    out.print(table)
+
+
+# ---------------------------------------------------------------------------------------
+# plot
+
+
+class FigureFormat(StrEnum):
+    png = "png"
+    pdf = "pdf"
+    svg = "svg"
+
+
+def _instants(text: str | None) -> list[float] | None:
+    if text is None:
+        return None
+    try:
+        values = [float(v) for v in split_list(text)]
+    except ValueError:
+        raise typer.BadParameter(f"expected times in s separated by commas, got {text!r}",
+                                 param_hint="--at") from None
+    if not values or not all(math.isfinite(v) for v in values):
+        raise typer.BadParameter(f"expected finite times in s, got {text!r}", param_hint="--at")
+    return values
+
+
+@app.command(
+    help=_paragraphs(
+        "Draw the paper's figures (Figs. 3-9) from one or more logs.",
+        "Several logs overlay on the same axes (proposed against baseline, Test 1 against "
+        "Test 2). Writes trajectory, errors, inputs, velocities, predicted Δν, profiles, "
+        "xy-plane and wave figures.",
+    ),
+    epilog="[bold]Examples[/]\n\n"
+    "auvctl plot outputs/case2_test2.h5\n\n"
+    "auvctl plot outputs/case1_spiral.h5 outputs/case1_baseline.h5 -o figures/case1\n\n"
+    "auvctl plot outputs/case1_spiral.h5 --at 349.8,350.2 --format pdf",
+)
+def plot(
+    logs: Annotated[
+        list[Path],
+        typer.Argument(metavar="LOG", help="One or more logs; several overlay on the same "
+                       "axes.", show_default=False),
+    ],
+    outdir: Annotated[
+        Path | None,
+        typer.Option("--output", "-o", help="Folder for the figures. Default: "
+                     "<folder of the first log>/<its name>-figures.", show_default=False),
+    ] = None,
+    fmt: Annotated[FigureFormat, typer.Option("--format", "-f", help="File format.")] = (
+        FigureFormat.png
+    ),
+    at: Annotated[
+        str | None,
+        typer.Option("--at", help="Instants of the predicted-Δν figure (Fig. 7), s, "
+                     "comma separated: 349.8,350.2.", show_default=False),
+    ] = None,
+) -> None:
+    """Draw the paper's figures (Figs. 3-9) from one or more logs."""
+    instants = _instants(at)
+    with user_errors():
+        from auvctl.log import read_log
+
+        results = [read_log(p) for p in logs]
+        folder = outdir if outdir is not None else logs[0].parent / f"{logs[0].stem}-figures"
+        from auvctl.plots import render_figures
+
+        try:
+            paths = render_figures(results, folder, fmt.value, instants)
+        except ValueError as exc:  # e.g. an instant outside every run
+            fail(str(exc))
+        except OSError as exc:
+            fail(f"{folder}: cannot write the figures ({exc.strerror or exc})")
+    for r in results:
+        if not r.complete:
+            warn(f"{r.metadata.get('source', '')}: partial run ({r.stop_reason})")
+    out.print(f"{len(paths)} figures written to [bold]{escape(str(folder))}[/]:",
+              soft_wrap=True)
+    for p in paths:
+        out.print(f"  {escape(p.name)}")
+
+
+# ---------------------------------------------------------------------------------------
+# sweep
+
+#: metrics shown in the sweep table (all of them are in the CSV)
+SWEEP_COLUMNS = (
+    ("rms_error", "RMS err (m)"),
+    ("docking_error_x", "dock x (m)"),
+    ("docking_error_y", "dock y (m)"),
+    ("docking_error_z", "dock z (m)"),
+    ("violation_tau_force", "τ over (N)"),
+    ("fallbacks", "fallbacks"),
+    ("step_time_median", "step (ms)"),
+)
+
+
+def _fmt(v: Any) -> str:
+    if v is None or v == "":
+        return ""
+    if isinstance(v, float):
+        return "—" if math.isnan(v) else f"{v:.4g}"
+    return str(v)
+
+
+@app.command(
+    help=_paragraphs(
+        "Run a scenario for each value of one parameter (and each seed), in parallel.",
+        "Each run writes its log to <output>/runs/; runs already complete there are "
+        "reused, so an interrupted sweep resumes. Writes <output>/summary.csv and a plot "
+        "of each metric against the parameter. Without SCENARIO it sweeps Case 1. Exit "
+        "code 1 if some run failed (the others still run).",
+    ),
+    epilog="[bold]Examples[/]\n\n"
+    "auvctl sweep --param R --values 0.01,0.05,0.5 --seeds 3 --workers 2\n\n"
+    "auvctl sweep case2_test2 --param N --values 10,20,30 -o outputs/sweep-N\n\n"
+    "auvctl sweep --param R --scheduler tcp://127.0.0.1:8786   (a running Dask cluster)\n\n"
+    "auvctl sweep case2_test1 --param d_max --set simulation.duration=60   (default grid)",
+)
+def sweep(
+    param: Annotated[
+        str,
+        typer.Option("--param", "-p", help="Parameter: a short name (R, N, Nu, Ts, d_max, "
+                     "...) or a dotted key (controller.R).", show_default=False),
+    ],
+    scenario: Annotated[
+        str, typer.Argument(metavar="SCENARIO", help="Scenario TOML file or shipped name.")
+    ] = "case1_spiral",
+    values: Annotated[
+        str | None,
+        typer.Option("--values", "-v", help="Values, comma separated, TOML syntax "
+                     "(0.01,0.05,0.5 or [1,2,3],[2,2,2]). Default: a grid around the "
+                     "scenario's value.", show_default=False),
+    ] = None,
+    seeds: Annotated[int, typer.Option("--seeds", min=1, help="Runs per value, with "
+                                       "seeds base, base+1, ...")] = 1,
+    workers: Annotated[
+        int | None,
+        typer.Option("--workers", "-w", min=1, help="Local worker processes. "
+                     "Default: the core count.", show_default=False),
+    ] = None,
+    scheduler: Annotated[
+        str | None,
+        typer.Option("--scheduler", help="Address of a running Dask scheduler "
+                     "(needs auvctl\\[distributed]).", show_default=False),
+    ] = None,
+    set_: SetOption = None,
+    outdir: Annotated[
+        Path | None,
+        typer.Option("--output", "-o", help="Output folder. Default: "
+                     "outputs/sweep-<param>.", show_default=False),
+    ] = None,
+) -> None:
+    """Sweep one parameter of a scenario over values and seeds."""
+    value_list = split_list(values) if values is not None else None
+    if value_list is not None and not value_list:
+        raise typer.BadParameter("no values given", param_hint="--values")
+    with user_errors():
+        from auvctl.sweep import run_sweep
+
+        progress = Progress(
+            TextColumn("[bold]sweep"), BarColumn(),
+            TextColumn("{task.completed}/{task.total} runs"),
+            TimeRemainingColumn(), TextColumn("{task.fields[last]}"),
+            console=err, disable=not err.is_terminal,
+        )
+
+        def on_run(done: int, total: int, row: dict) -> None:
+            if progress.disable:
+                err.print(f"  [{done}/{total}] {Path(row['log']).stem}: {row['status']}")
+                return
+            if not progress.tasks:
+                progress.add_task("sweep", total=total, last="")
+            progress.update(progress.tasks[0].id, completed=done,
+                            last=f"{Path(row['log']).stem}: {row['status']}")
+
+        try:
+            with progress:
+                res = run_sweep(scenario=scenario, param=param, values=value_list, seeds=seeds,
+                                workers=workers, scheduler=scheduler,
+                                overrides=list(set_ or []), outdir=outdir, progress=on_run)
+        except KeyboardInterrupt:
+            where = outdir or Path("outputs") / f"sweep-{param}"
+            fail(f"sweep interrupted; finished runs are kept in {where}/runs, and the same "
+                 "command resumes it", EXIT_INTERRUPTED)
+    for w in res.warnings:
+        warn(w)
+    _print_sweep(res)
+    if res.failed:
+        for stem, reason in res.failed:
+            err.print(f"[red]failed:[/] {escape(stem)}: {escape(reason)}")
+        fail(f"{len(res.failed)} of {len(res.rows)} runs failed", EXIT_FAILED)
+
+
+def _print_sweep(res: Any) -> None:
+    table = Table(title=f"sweep of {res.param}", title_justify="left")
+    table.add_column(res.param.rsplit(".", 1)[-1], justify="right")
+    table.add_column("seed", justify="right")
+    table.add_column("status")
+    for _, head in SWEEP_COLUMNS:
+        table.add_column(head, justify="right")
+    style = {"done": "green", "reused": "cyan", "failed": "red"}
+    for row in res.rows:
+        m = row.get("metrics") or {}
+        status = row["status"]
+        table.add_row(escape(str(row["value_text"])), str(row["seed"]),
+                      f"[{style.get(status, 'white')}]{status}[/]",
+                      *(_fmt(m.get(k)) for k, _ in SWEEP_COLUMNS))
+    out.print(table)
+    if res.skipped:
+        out.print(f"{res.skipped} run(s) reused from a previous sweep")
+    out.print(f"summary written to [bold]{escape(str(res.csv_path))}[/]", soft_wrap=True)
+    if res.plot_path is not None:
+        out.print(f"plot written to [bold]{escape(str(res.plot_path))}[/]", soft_wrap=True)
+
+
+def main() -> None:
+    """Entry point of the ``auvctl`` script and ``python -m auvctl``."""
+    try:
+        app()
+    except KeyboardInterrupt:
+        # Ctrl-C outside a run (e.g. while importing): no traceback
+        err.print("[yellow]interrupted[/]")
+        sys.exit(EXIT_INTERRUPTED)
