@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
+from rich import box
 from rich.console import Console
 from rich.markup import escape
 from rich.progress import (
@@ -476,23 +477,26 @@ def plot(
 # ---------------------------------------------------------------------------------------
 # sweep
 
-#: metrics shown in the sweep table (all of them are in the CSV)
+#: metrics shown in the sweep table (all of them are in the CSV), with short headers
 SWEEP_COLUMNS = (
-    ("rms_error", "RMS err (m)"),
-    ("docking_error_x", "dock x (m)"),
-    ("docking_error_y", "dock y (m)"),
-    ("docking_error_z", "dock z (m)"),
-    ("violation_tau_force", "τ over (N)"),
-    ("fallbacks", "fallbacks"),
-    ("step_time_median", "step (ms)"),
+    ("rms_error", "RMS m"),
+    ("docking_error_x", "dock x"),
+    ("docking_error_y", "dock y"),
+    ("docking_error_z", "dock z"),
+    ("fallbacks", "fallbk"),
+    ("step_time_median", "step ms"),
 )
+SWEEP_CAPTION = ("RMS: position error while tracking, m; dock: mean |error| over the final "
+                 "30 s, m; fallbk: fallback steps; "
+                 "step: median controller time, ms. Every metric (and the largest violation of "
+                 "each bound) is in the CSV.")
 
 
 def _fmt(v: Any) -> str:
     if v is None or v == "":
         return ""
     if isinstance(v, float):
-        return "—" if math.isnan(v) else f"{v:.4g}"
+        return "—" if math.isnan(v) else f"{v:.3g}"
     return str(v)
 
 
@@ -560,12 +564,12 @@ def sweep(
 
         def on_run(done: int, total: int, row: dict) -> None:
             if progress.disable:
-                err.print(f"  [{done}/{total}] {Path(row['log']).stem}: {row['status']}")
+                err.print(f"  {done}/{total} {escape(Path(row['log']).stem)}: {row['status']}")
                 return
             if not progress.tasks:
                 progress.add_task("sweep", total=total, last="")
             progress.update(progress.tasks[0].id, completed=done,
-                            last=f"{Path(row['log']).stem}: {row['status']}")
+                            last=escape(f"{Path(row['log']).stem}: {row['status']}"))
 
         try:
             with progress:
@@ -586,12 +590,13 @@ def sweep(
 
 
 def _print_sweep(res: Any) -> None:
-    table = Table(title=f"sweep of {res.param}", title_justify="left")
-    table.add_column(res.param.rsplit(".", 1)[-1], justify="right")
-    table.add_column("seed", justify="right")
-    table.add_column("status")
+    table = Table(title=f"sweep of {res.param}", title_justify="left", box=box.SIMPLE_HEAD,
+                  caption=SWEEP_CAPTION, caption_justify="left", padding=(0, 1))
+    table.add_column(res.param.rsplit(".", 1)[-1], justify="right", min_width=6)
+    table.add_column("seed", justify="right", min_width=4)
+    table.add_column("status", min_width=6)
     for _, head in SWEEP_COLUMNS:
-        table.add_column(head, justify="right")
+        table.add_column(head, justify="right", max_width=8)
     style = {"done": "green", "reused": "cyan", "failed": "red"}
     for row in res.rows:
         m = row.get("metrics") or {}
@@ -599,7 +604,9 @@ def _print_sweep(res: Any) -> None:
         table.add_row(escape(str(row["value_text"])), str(row["seed"]),
                       f"[{style.get(status, 'white')}]{status}[/]",
                       *(_fmt(m.get(k)) for k, _ in SWEEP_COLUMNS))
-    out.print(table)
+    # piped output need not fit the 80 columns rich assumes without a terminal
+    wide = out if out.is_terminal else Console(file=out.file, width=132, highlight=False)
+    wide.print(table)
     if res.skipped:
         out.print(f"{res.skipped} run(s) reused from a previous sweep")
     out.print(f"summary written to [bold]{escape(str(res.csv_path))}[/]", soft_wrap=True)
