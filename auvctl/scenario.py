@@ -20,7 +20,15 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 import tomli_w
-from pydantic import Field, NonNegativeFloat, PositiveFloat, PositiveInt, model_validator
+from pydantic import (
+    Field,
+    NonNegativeFloat,
+    PositiveFloat,
+    PositiveInt,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 from auvctl.errors import InputError, Problem
 from auvctl.validation import StrictModel, parse_toml, read_toml, validate
@@ -159,14 +167,11 @@ class ControllerSettings(StrictModel):
             raise ValueError(f"Nu = {self.Nu} must not exceed N = {self.N}")
         return self
 
-    @model_validator(mode="after")
-    def _weights(self) -> ControllerSettings:
-        for name, definite in (("Q1", False), ("Q2", False), ("R", True), ("P", True)):
-            try:
-                _check_weight(getattr(self, name), definite=definite)
-            except ValueError as exc:
-                raise ValueError(f"{name}: {exc}") from None
-        return self
+    @field_validator("Q1", "Q2", "R", "P")
+    @classmethod
+    def _weights(cls, w: Weight, info: ValidationInfo) -> Weight:
+        # per field, so the error names controller.R and is reported with the others
+        return _check_weight(w, definite=info.field_name in ("R", "P"))
 
 
 class LimitSettings(StrictModel):
@@ -202,15 +207,15 @@ class WorkspaceSettings(StrictModel):
                 lo[i], hi[i] = -abs(v), abs(v)
         return lo, hi
 
-    @model_validator(mode="after")
-    def _not_empty(self) -> WorkspaceSettings:
-        for axis in ("x", "y", "z"):
-            v = getattr(self, axis)
-            if isinstance(v, list) and v[0] > v[1]:
-                raise ValueError(f"{axis}: empty interval [{v[0]}, {v[1]}]")
-            if isinstance(v, float) and v < 0:
-                raise ValueError(f"{axis}: a half-width must not be negative")
-        return self
+    @field_validator("x", "y", "z")
+    @classmethod
+    def _not_empty(cls, v: Interval | None) -> Interval | None:
+        # per field, so the error names workspace.x
+        if isinstance(v, list) and v[0] > v[1]:
+            raise ValueError(f"empty interval [{v[0]}, {v[1]}]")
+        if isinstance(v, float) and v < 0:
+            raise ValueError("a half-width must not be negative")
+        return v
 
 
 class CurrentSettings(StrictModel):
