@@ -682,8 +682,10 @@ def run_sweep(
         by_log = {t.log: t for t in todo}
         stream = (_run_dask(todo, scheduler) if scheduler is not None
                   else _run_local(todo, workers or os.cpu_count() or 1))
-        for row in stream:
-            record(row, by_log[row["log"]])
+        # closing: a Ctrl-C in the progress callback still stops the workers, at once
+        with contextlib.closing(stream):
+            for row in stream:
+                record(row, by_log[row["log"]])
 
     final = [r for r in rows if r is not None]
     failed = [(Path(r["log"]).stem, r["reason"]) for r in final if r["status"] == FAILED]
