@@ -200,6 +200,14 @@ def test_controller_gets_x_k_x_k_minus_1_and_tau_k_minus_1(vehicle):
             np.testing.assert_array_equal(x_next, ctrl.calls[k + 1][2])
     assert np.any(res.tau_wave != 0)  # the waves were on
 
+    # the waves advance once per sub-step: row k's wave force is that of a lone wave model
+    # (same seed) advanced k * substeps times
+    lone = _waves(seed=7, h=Ts / substeps)
+    for k in range(steps + 1):
+        np.testing.assert_array_equal(res.tau_wave[k], lone.force())
+        for _ in range(substeps):
+            lone.advance()
+
     # the per-step diagnostics land in row k
     ks = np.arange(steps + 1)
     np.testing.assert_array_equal(res.desired, np.repeat(ks[:, None], 6, axis=1))
