@@ -421,6 +421,10 @@ def _stop_pool(pool: ProcessPoolExecutor, futures: dict[Future, RunTask]) -> Non
                 tmp.unlink()
 
 
+#: how long to try reaching a Dask scheduler before it is reported unreachable
+DASK_CONNECT_TIMEOUT = "10s"
+
+
 def _connect_dask(scheduler: str) -> Any:
     try:
         from dask.distributed import Client
@@ -429,17 +433,16 @@ def _connect_dask(scheduler: str) -> Any:
                                                      "installed: pip install "
                                                      "'auvctl[distributed]'")]) from None
     try:
-        return Client(scheduler, timeout="10s")
+        return Client(scheduler, timeout=DASK_CONNECT_TIMEOUT)
     except (OSError, TimeoutError, ValueError) as exc:
         raise InputError("--scheduler", [Problem(scheduler, "cannot connect to the Dask "
                                                             f"scheduler: {exc}")]) from None
 
 
-def _run_dask(tasks: list[RunTask], scheduler: str) -> Iterator[dict[str, Any]]:
-    """Yield the rows of ``tasks`` as they finish, on an existing Dask cluster."""
+def _run_dask(tasks: list[RunTask], client: Any) -> Iterator[dict[str, Any]]:
+    """Yield the rows of ``tasks`` as they finish, on the Dask cluster of ``client``."""
     from dask.distributed import as_completed
 
-    client = _connect_dask(scheduler)
     futures: dict[Any, RunTask] = {}
     try:
         # pure=False: a rerun must run again, not fetch a result the cluster remembers
@@ -452,12 +455,10 @@ def _run_dask(tasks: list[RunTask], scheduler: str) -> Iterator[dict[str, Any]]:
             except Exception as exc:  # the task was lost (worker died, cluster gone)
                 yield futures[fut].row(FAILED, f"dask task failed: {exc!r}")
     except BaseException:
+        # running tasks cannot be interrupted; they finish (and write complete logs)
         with contextlib.suppress(Exception):
             client.cancel(list(futures), force=True)
         raise
-    finally:
-        with contextlib.suppress(Exception):
-            client.close()
 
 
 # ---------------------------------------------------------------------------------------
@@ -656,8 +657,21 @@ def run_sweep(
     out = Path(outdir) if outdir is not None else Path("outputs") / f"sweep-{param}"
     runs_dir = out / "runs"
     tasks, notes = plan_sweep(scenario, key, values, seeds, overrides, runs_dir)
-    if scheduler is not None:
-        _connect_dask(scheduler).close()  # fail on a bad address before touching files
+    # connect first: a bad address is a user error before any file is touched
+    client = _connect_dask(scheduler) if scheduler is not None else None
+    try:
+        return _sweep(tasks, key, param, out, client, workers, progress, notes)
+    finally:
+        if client is not None:
+            with contextlib.suppress(Exception):
+                client.close()
+
+
+def _sweep(tasks: list[RunTask], key: str, param: str, out: Path, client: Any,
+           workers: int | None, progress: ProgressCallback | None,
+           notes: list[str]) -> SweepResult:
+    """Reuse what is complete, run the rest, write the CSV and the plot."""
+    runs_dir = out / "runs"
     runs_dir.mkdir(parents=True, exist_ok=True)
 
     rows: list[dict[str, Any] | None] = [None] * len(tasks)
@@ -680,7 +694,7 @@ def run_sweep(
     skipped = done
     if todo:
         by_log = {t.log: t for t in todo}
-        stream = (_run_dask(todo, scheduler) if scheduler is not None
+        stream = (_run_dask(todo, client) if client is not None
                   else _run_local(todo, workers or os.cpu_count() or 1))
         # closing: a Ctrl-C in the progress callback still stops the workers, at once
         with contextlib.closing(stream):

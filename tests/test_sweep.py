@@ -22,6 +22,7 @@ import psutil
 import pytest
 from pydantic import BaseModel
 
+import auvctl.sweep as sweep_module
 from auvctl.errors import InputError
 from auvctl.log import read_log
 from auvctl.metrics import summarize
@@ -217,8 +218,9 @@ def test_dask_cluster_gives_the_same_metrics_as_local_processes(local, dask_clus
     assert a["rms_error"] != b["rms_error"]
 
 
-def test_unreachable_scheduler_is_a_user_error(tmp_path):
+def test_unreachable_scheduler_is_a_user_error(tmp_path, monkeypatch):
     pytest.importorskip("dask.distributed")
+    monkeypatch.setattr(sweep_module, "DASK_CONNECT_TIMEOUT", "1s")  # give up sooner
     # a port nobody listens on: bind one, then close it
     import socket
 
