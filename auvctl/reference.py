@@ -162,7 +162,7 @@ class Reference:
         self.Ts = float(Ts)
         self.docking = docking
         # last step on the smooth trajectory; the small margin absorbs k*Ts rounding
-        self.k_end = int(math.floor(trajectory.t_end / self.Ts + 1e-9))
+        self.k_end = math.floor(trajectory.t_end / self.Ts + 1e-9)
         self.p_t = trajectory.pose(self.k_end * self.Ts)
         if docking is not None:
             self.t_s = transition_steps(self.p_t[:3], docking.pose[:3], self.Ts, docking.speed)

@@ -255,6 +255,14 @@ class SolverSettings(StrictModel):
     """Any installed CVXPY QP solver (``CLARABEL``, ``OSQP``, ``PIQP``, ...)."""
     options: dict[str, float | int | bool | str] = {}
     """Passed to the solver as keyword arguments."""
+    formulation: Literal["sparse", "condensed"] = "sparse"
+    """``sparse``: the stage-wise CVXPY problems that read like the paper; ``condensed``:
+    the same QPs with the prediction eliminated (small dense QPs for active-set solvers)."""
+    skip_governor: bool = True
+    """Skip the governor's QP when ``y^d(k)`` is reachable (exact; see VelocityFormMPC)."""
+    governor_margin: Annotated[float, Field(ge=0, lt=0.5)] = 0.01
+    """Fraction by which the governor (20) tightens the input, velocity and pitch bounds so
+    that (22) keeps an interior around ``r(k)``."""
 
 
 class Scenario(StrictModel):

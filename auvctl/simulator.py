@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from auvctl.controller.base import ControlStep, Controller
+from auvctl.controller.base import Controller, ControlStep
 from auvctl.environment import WaveModel, current_body
 from auvctl.kinematics import Array
 from auvctl.vehicle import Vehicle

@@ -48,4 +48,6 @@ def build_controller(s: Scenario, vehicle: Vehicle, reference: Reference) -> Con
         return BaselineMPC(vehicle, reference, s.simulation.Ts, c.N, c.Nu, weights(s),
                            constraint_set(s), solve)
     return VelocityFormMPC(vehicle, reference, s.simulation.Ts, c.N, c.Nu, weights(s),
-                           constraint_set(s), solve)
+                           constraint_set(s), solve, governor_margin=s.solver.governor_margin,
+                           formulation=s.solver.formulation,
+                           skip_governor=s.solver.skip_governor)

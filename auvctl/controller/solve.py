@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+import warnings
 from typing import Any
 
 import cvxpy as cp
@@ -17,6 +18,14 @@ _STATUS = {
     cp.INFEASIBLE_INACCURATE: SolveStatus.INFEASIBLE,
     cp.UNBOUNDED: SolveStatus.ERROR,
     cp.UNBOUNDED_INACCURATE: SolveStatus.ERROR,
+}
+
+
+#: Solver settings chosen for this controller (a scenario's ``[solver.options]`` override
+#: them). Clarabel: presolve off, so that CVXPY's warm path updates the data of the
+#: existing solver instead of setting up a new one every step.
+DEFAULT_OPTIONS: dict[str, dict[str, Any]] = {
+    "CLARABEL": {"presolve_enable": False},
 }
 
 
@@ -43,7 +52,7 @@ class CvxpySolve:
     def __init__(self, solver: str = "CLARABEL", options: dict[str, Any] | None = None,
                  accept_inaccurate: bool = True):
         self.solver = solver.upper()
-        self.options = dict(options or {})
+        self.options = {**DEFAULT_OPTIONS.get(self.solver, {}), **(options or {})}
         self.accept_inaccurate = accept_inaccurate
 
     def __call__(self, problem: cp.Problem, variables: list[cp.Variable]) -> SolveRecord:
@@ -63,7 +72,10 @@ class CvxpySolve:
         """
         t0 = time.perf_counter()
         try:
-            problem.solve(solver=self.solver, warm_start=True, **self.options)
+            with warnings.catch_warnings():
+                # an inaccurate solve is reported in the record, not as a Python warning
+                warnings.simplefilter("ignore", UserWarning)
+                problem.solve(solver=self.solver, warm_start=True, **self.options)
         except (cp.error.SolverError, ValueError, ArithmeticError) as exc:
             rec = SolveRecord(status=SolveStatus.ERROR, time=time.perf_counter() - t0)
             rec.message = str(exc)  # type: ignore[attr-defined]

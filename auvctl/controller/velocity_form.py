@@ -57,8 +57,16 @@ class ConstraintSet:
 class VelocityFormPrediction:
     """Variables, parameters and constraints of the velocity-form prediction (17).
 
-    One instance belongs to one CVXPY problem. `update` writes the step's data into the
-    parameters.
+    One instance belongs to one CVXPY problem; `update` writes the step's data into the
+    parameters. The decision variables are the input increments ``Delta tau``, the
+    velocity increments ``Delta nu``, the outputs and the linear velocities (the only
+    velocities with bounds); the position increments ``Delta eta_j = eta_j - eta_{j-1}``
+    are expressions, so the outputs are running sums of the predicted increments.
+
+    The outputs are carried relative to an offset ``eta_ref`` chosen by each problem
+    (``r(k)`` for (22), ``y^d(k)`` for (20)): ``e_j = y(k+j|k) - eta_ref``. The costs are
+    then plain quadratic forms of the variables, and the QP never sees absolute positions
+    of hundreds of metres, which would swamp the solver's tolerances.
 
     Parameters
     ----------
@@ -71,53 +79,70 @@ class VelocityFormPrediction:
 
     def __init__(self, N: int, Nu: int, Bnu: Array, limits: ConstraintSet):
         self.N, self.Nu = N, Nu
-        # decision variables: input increments, predicted state increments and states
-        self.dtau = cp.Variable((Nu, 6), name="dtau")  # Delta tau(k+i|k), i = 0..Nu-1
-        self.dx = cp.Variable((N, 12), name="dx")  # Delta x(k+j|k), j = 1..N
-        self.x = cp.Variable((N, 12), name="x")  # x(k+j|k), j = 1..N
+        # Decision variables. The two that carry the quadratic costs are flat vectors, so
+        # that CVXPY puts the costs straight into the QP's P matrix (a quadratic form of a
+        # reshaped variable would cost one auxiliary variable per entry); the reshaped
+        # views, one row per prediction step, are used everywhere else.
+        # The input increments are scaled by tau_max (dimensionless, of order one), which
+        # keeps the QP's numbers within a few decades of each other (B = Ts M^-1 alone is
+        # ~2.5e-4): interior-point solvers then converge in fewer, accurate iterations.
+        self.tau_scale = np.asarray(limits.tau_max, dtype=float)
+        self.dtau_vec = cp.Variable(6 * Nu, name="dtau_scaled")  # Delta tau / tau_max
+        self.e_vec = cp.Variable(6 * N, name="e")  # y(k+j|k) - eta_ref, j = 1..N
+        self.dtau = cp.reshape(self.dtau_vec, (Nu, 6), order="C")
+        self.e = cp.reshape(self.e_vec, (N, 6), order="C")
+        self.dnu = cp.Variable((N, 6), name="dnu")  # Delta nu(k+j|k), j = 1..N
+        self.uvw = cp.Variable((N, 3), name="uvw")  # [u, v, w](k+j|k), j = 1..N
         # per-step data; the transposes let the stage recursion be one matrix product
         self.TsJ1_T = cp.Parameter((3, 3), name="TsJ1_T")
         self.TsJ2_T = cp.Parameter((3, 3), name="TsJ2_T")
         self.Ad_T = cp.Parameter((6, 6), name="Ad_T")
         self.dx1_free = cp.Parameter(12, name="dx1_free")  # A Delta x(k)
-        self.x_k = cp.Parameter(12, name="x_k")  # x(k)
-        self.tau_prev = cp.Parameter(6, name="tau_prev")  # tau(k-1)
+        self.e_k = cp.Parameter(6, name="e_k")  # eta(k) - eta_ref
+        self.theta_ref = cp.Parameter(name="theta_ref")  # pitch of eta_ref
+        self.uvw_k = cp.Parameter(3, name="uvw_k")  # [u, v, w](k)
+        self.tau_prev = cp.Parameter(6, name="tau_prev")  # tau(k-1) / tau_max
 
-        dx, x, dtau = self.dx, self.x, self.dtau
-        BT = Bnu.T
+        dtau, dnu, e = self.dtau, self.dnu, self.e
+        BT = (Bnu * self.tau_scale[None, :]).T  # (B diag(tau_max))^T acts on scaled rows
+        # Delta eta(k+j|k) = y(k+j|k) - y(k+j-1|k): the outputs are running sums
+        deta = cp.vstack([e[0] - self.e_k, e[1:] - e[:-1]]) if N > 1 else (
+            cp.reshape(e[0] - self.e_k, (1, 6), order="C"))
         c = []
         # Delta x(k+1|k) = A Delta x(k) + B Delta tau(k|k)
-        c.append(dx[0, :6] == self.dx1_free[:6])
-        c.append(dx[0, 6:] == self.dx1_free[6:] + dtau[0] @ BT)
+        c.append(deta[0] == self.dx1_free[:6])
+        c.append(dnu[0] == self.dx1_free[6:] + dtau[0] @ BT)
         if N > 1:
             # Delta eta_j = Delta eta_{j-1} + Ts J Delta nu_{j-1}
-            c.append(dx[1:, 0:3] == dx[:-1, 0:3] + dx[:-1, 6:9] @ self.TsJ1_T)
-            c.append(dx[1:, 3:6] == dx[:-1, 3:6] + dx[:-1, 9:12] @ self.TsJ2_T)
-            # Delta nu_j = Ad Delta nu_{j-1} + B Delta tau_{j-1} (zero beyond Nu)
+            c.append(deta[1:, 0:3] == deta[:-1, 0:3] + dnu[:-1, 0:3] @ self.TsJ1_T)
+            c.append(deta[1:, 3:6] == deta[:-1, 3:6] + dnu[:-1, 3:6] @ self.TsJ2_T)
+            # Delta nu_j = Ad Delta nu_{j-1} + B Delta tau_{j-1}, Delta tau = 0 beyond Nu
             n_in = min(Nu, N) - 1
             if n_in > 0:
-                c.append(dx[1 : n_in + 1, 6:] == dx[:n_in, 6:] @ self.Ad_T + dtau[1:] @ BT)
+                c.append(dnu[1 : n_in + 1] == dnu[:n_in] @ self.Ad_T + dtau[1:] @ BT)
             if n_in + 1 < N:
-                c.append(dx[n_in + 1 :, 6:] == dx[n_in:-1, 6:] @ self.Ad_T)
-        # running sums: x_j = x_{j-1} + Delta x_j, x_0 = x(k)
-        c.append(x[0] == self.x_k + dx[0])
+                c.append(dnu[n_in + 1 :] == dnu[n_in:-1] @ self.Ad_T)
+        # linear velocities as running sums of Delta nu, for their bounds
+        c.append(self.uvw[0] == self.uvw_k + dnu[0, :3])
         if N > 1:
-            c.append(x[1:] == x[:-1] + dx[1:])
-        # inputs tau(k+i|k) = tau(k-1) + sum Delta tau within |tau| <= tau_max
-        tau = self.tau_prev[None, :] + cp.cumsum(dtau, axis=0)
-        self.tau = tau
-        c += [tau <= limits.tau_max[None, :], tau >= -limits.tau_max[None, :]]
+            c.append(self.uvw[1:] == self.uvw[:-1] + dnu[1:, :3])
+        # inputs tau(k+i|k) = tau(k-1) + sum_{l<=i} Delta tau(k+l|k) within |tau| <= tau_max,
+        # divided by tau_max; the running sum is a constant lower-triangular matrix
+        T = np.kron(np.tril(np.ones((Nu, Nu))), np.eye(6))
+        tau_prev = cp.hstack([self.tau_prev] * Nu) if Nu > 1 else self.tau_prev
+        c += [T @ self.dtau_vec <= 1.0 - tau_prev, -(T @ self.dtau_vec) <= 1.0 + tau_prev]
         # states: |u|, |v|, |w| and |theta| bounds on x(k+j|k), j = 1..N
         vmax = limits.velocity_max[None, :]
-        c += [x[:, 6:9] <= vmax, x[:, 6:9] >= -vmax]
-        c += [x[:, 4] <= limits.theta_max, x[:, 4] >= -limits.theta_max]
+        c += [self.uvw <= vmax, self.uvw >= -vmax]
+        theta = e[:, 4] + self.theta_ref
+        c += [theta <= limits.theta_max, theta >= -limits.theta_max]
         # terminal constraint Delta nu(k+N|k) = 0; y(k+N|k) = r is added by each problem
-        c.append(dx[N - 1, 6:] == 0)
+        c.append(dnu[N - 1] == 0)
         self.constraints = c
-        self.y_N = x[N - 1, :6]  # y(k+N|k)
-        self.y = x[:, :6]  # y(k+j|k), j = 1..N
+        self.e_N = e[N - 1]  # y(k+N|k) - eta_ref
 
-    def update(self, model: LPVModel, x: Array, x_prev: Array, tau_prev: Array) -> None:
+    def update(self, model: LPVModel, x: Array, x_prev: Array, tau_prev: Array,
+               eta_ref: Array) -> None:
         """Write one step's data into the parameters.
 
         Parameters
@@ -128,6 +153,8 @@ class VelocityFormPrediction:
             ``x(k)`` and ``x(k-1)``.
         tau_prev : (6,) array
             ``tau(k-1)``.
+        eta_ref : (6,) array
+            Offset the outputs are carried relative to.
         """
         d = x - x_prev
         free = np.empty(12)
@@ -138,16 +165,19 @@ class VelocityFormPrediction:
         self.TsJ2_T.value = model.TsJ2.T
         self.Ad_T.value = model.Ad.T
         self.dx1_free.value = free
-        self.x_k.value = x
-        self.tau_prev.value = tau_prev
+        self.e_k.value = x[:6] - eta_ref
+        self.theta_ref.value = float(eta_ref[4])
+        self.uvw_k.value = x[6:9]
+        self.tau_prev.value = tau_prev / self.tau_scale
 
     def plan(self) -> Array:
         """The optimal ``Delta U`` as an (Nu, 6) array (N, N m)."""
-        return np.asarray(self.dtau.value, dtype=float)
+        scaled = np.asarray(self.dtau_vec.value, dtype=float).reshape(self.Nu, 6)
+        return scaled * self.tau_scale[None, :]
 
     def predicted_dnu(self) -> Array:
         """Predicted ``Delta nu(k+j|k)``, ``j = 1..N``, (N, 6)."""
-        return np.asarray(self.dx.value[:, 6:], dtype=float)
+        return np.asarray(self.dnu.value, dtype=float)
 
 
 def _sqrt_weight(W: Array) -> Array:
@@ -161,7 +191,10 @@ class ReachableReferenceProblem:
 
     ``r(k) = argmin ||r - y^d(k)||_P^2`` over ``(r, Delta U)`` such that ``Delta U`` satisfies
     the input, state and terminal constraints with ``y(k+N|k) = r`` and, with a workspace,
-    ``r_xyz`` in the box. (The lambda-condition of R_y holds by convexity.)
+    ``r_xyz`` in the box. (The lambda-condition of R_y holds by convexity.) The decision
+    variable is the offset ``d = r - y^d(k)``. The objective fixes ``r`` but not
+    ``Delta U``; a tiny ``eps ||Delta tau / tau_max||^2`` picks the smallest plan, so the
+    plan (used as the MPC's fallback) is unique.
 
     Parameters
     ----------
@@ -170,25 +203,48 @@ class ReachableReferenceProblem:
     limits : ConstraintSet
     P : (6, 6) array
         Positive definite weight.
+    eps : float
+        Weight of the plan regulariser (dimensionless; ``r`` moves by about ``eps``).
     """
 
-    def __init__(self, N: int, Nu: int, Bnu: Array, limits: ConstraintSet, P: Array):
+    def __init__(self, N: int, Nu: int, Bnu: Array, limits: ConstraintSet, P: Array,
+                 eps: float = 1e-8):
         self.prediction = pred = VelocityFormPrediction(N, Nu, Bnu, limits)
-        self.r = cp.Variable(6, name="r")
+        self.d = cp.Variable(6, name="r_minus_yd")  # r - y^d(k)
         self.y_d = cp.Parameter(6, name="y_d")
-        LP = _sqrt_weight(P)
-        cons = [*pred.constraints, pred.y_N == self.r]
+        cons = [*pred.constraints, pred.e_N == self.d]  # y(k+N|k) = r, outputs rel. to y^d
+        # workspace box on r_xyz = y^d_xyz + d_xyz
         lo, hi = limits.box_lo, limits.box_hi
         for i in range(3):
             if np.isfinite(lo[i]):
-                cons.append(self.r[i] >= lo[i])
+                cons.append(self.y_d[i] + self.d[i] >= lo[i])
             if np.isfinite(hi[i]):
-                cons.append(self.r[i] <= hi[i])
-        self.problem = cp.Problem(cp.Minimize(cp.sum_squares((self.r - self.y_d) @ LP)), cons)
+                cons.append(self.y_d[i] + self.d[i] <= hi[i])
+        # ||d||_P^2 + eps ||Delta tau / tau_max||^2 (the increments are already scaled)
+        objective = cp.quad_form(self.d, 0.5 * (P + P.T)) + eps * cp.sum_squares(pred.dtau_vec)
+        self.problem = cp.Problem(cp.Minimize(objective), cons)
+        self._y_d = np.zeros(6)
+
+    def update(self, model: LPVModel, x: Array, x_prev: Array, tau_prev: Array,
+               y_d: Array) -> None:
+        """Write one step's data (model, ``x(k)``, ``x(k-1)``, ``tau(k-1)``, ``y^d(k)``)."""
+        self.prediction.update(model, x, x_prev, tau_prev, eta_ref=y_d)
+        self.y_d.value = y_d
+        self._y_d = np.asarray(y_d, dtype=float)
+
+    def reference(self) -> Array:
+        """``r(k)`` of the solution."""
+        return self._y_d + np.asarray(self.d.value, dtype=float)
+
+    def plan(self) -> Array:
+        return self.prediction.plan()
+
+    def predicted_dnu(self) -> Array:
+        return self.prediction.predicted_dnu()
 
     @property
     def variables(self) -> list[cp.Variable]:
-        return [self.r, self.prediction.dtau]
+        return [self.d, self.prediction.dtau_vec]
 
 
 class VelocityMPCProblem:
@@ -196,38 +252,58 @@ class VelocityMPCProblem:
 
     ``min sum_{j=1}^{N-1} ||r(k) - y(k+j|k)||_Q^2 + sum_{i=0}^{Nu-1} ||Delta tau(k+i|k)||_R^2``
     subject to the prediction, input and state bounds and the terminal constraints
-    ``y(k+N|k) = r(k)``, ``Delta nu(k+N|k) = 0``.
+    ``y(k+N|k) = r(k)``, ``Delta nu(k+N|k) = 0``. The outputs are carried as
+    ``e_j = y(k+j|k) - r(k)``.
 
     Parameters
     ----------
     N, Nu : int
     Bnu : (6, 6) array
     limits : ConstraintSet
+    Q1, Q2 : (6, 6) arrays
+        Output weights between which Algorithm 1 switches (positive semidefinite).
     R : (6, 6) array
         Positive definite weight on the increments.
     """
 
-    def __init__(self, N: int, Nu: int, Bnu: Array, limits: ConstraintSet, R: Array):
+    def __init__(self, N: int, Nu: int, Bnu: Array, limits: ConstraintSet, Q1: Array,
+                 Q2: Array, R: Array):
         self.prediction = pred = VelocityFormPrediction(N, Nu, Bnu, limits)
-        self.r = cp.Parameter(6, name="r")
-        # Q is switched by Algorithm 1, so its square root L (Q = L L^T) is a parameter.
-        # DPP forbids (y - r) @ L with both r and L parameters, so r^T L is its own
-        # parameter, kept consistent by `set_reference`.
-        self.LQ = cp.Parameter((6, 6), name="LQ")
-        self.r_LQ = cp.Parameter(6, name="r_LQ")
-        LR = _sqrt_weight(R)
-        tracking = cp.sum_squares(pred.y[: N - 1] @ self.LQ - self.r_LQ[None, :])
-        effort = cp.sum_squares(pred.dtau @ LR)
-        cons = [*pred.constraints, pred.y_N == self.r]  # terminal constraint y(k+N|k) = r(k)
+        self.N = N
+        # Algorithm 1 switches Q between Q1 and Q2: Q = a1 Q1 + a2 Q2 with the selector
+        # (a1, a2) = (1, 0) or (0, 1) as parameters, which keeps the problem DPP.
+        self.a1 = cp.Parameter(nonneg=True, name="a1")
+        self.a2 = cp.Parameter(nonneg=True, name="a2")
+        stages = np.diag(np.r_[np.ones(N - 1), 0.0])  # j = N is fixed by y(k+N|k) = r
+        # The cost is divided by `cost_scale` (the largest weight) so the solver sees numbers
+        # of order one; `objective` multiplies it back.
+        self.cost_scale = float(max(np.abs(Q1).max(), np.abs(Q2).max(), 1e-12))
+        Qbar1 = np.kron(stages, 0.5 * (Q1 + Q1.T)) / self.cost_scale
+        Qbar2 = np.kron(stages, 0.5 * (Q2 + Q2.T)) / self.cost_scale
+        Ds = np.diag(pred.tau_scale)
+        Rbar = np.kron(np.eye(Nu), Ds @ (0.5 * (R + R.T)) @ Ds) / self.cost_scale
+        e = pred.e_vec
+        tracking = self.a1 * cp.quad_form(e, Qbar1) + self.a2 * cp.quad_form(e, Qbar2)
+        effort = cp.quad_form(pred.dtau_vec, Rbar)
+        cons = [*pred.constraints, pred.e_N == 0]  # terminal constraint y(k+N|k) = r(k)
         self.problem = cp.Problem(cp.Minimize(tracking + effort), cons)
 
-    def set_reference(self, r: Array, Q: Array) -> None:
-        """Set ``r(k)`` and the output weight ``Q`` (switched by Algorithm 1)."""
-        L = _sqrt_weight(Q)
-        self.r.value = r
-        self.LQ.value = L
-        self.r_LQ.value = r @ L
+    def update(self, model: LPVModel, x: Array, x_prev: Array, tau_prev: Array, r: Array,
+               use_Q2: bool) -> None:
+        """Write one step's data, ``r(k)`` and Algorithm 1's choice of ``Q2`` over ``Q1``."""
+        self.prediction.update(model, x, x_prev, tau_prev, eta_ref=r)
+        self.a1.value, self.a2.value = (0.0, 1.0) if use_Q2 else (1.0, 0.0)
+
+    def plan(self) -> Array:
+        return self.prediction.plan()
+
+    def predicted_dnu(self) -> Array:
+        return self.prediction.predicted_dnu()
+
+    def objective(self) -> float:
+        """The cost (21) of the solution."""
+        return float(self.problem.value) * self.cost_scale
 
     @property
     def variables(self) -> list[cp.Variable]:
-        return [self.prediction.dtau]
+        return [self.prediction.dtau_vec]

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from auvctl.controller.base import ControlStep, Fallback, SolveRecord, SolveStatus
+from auvctl.controller.condensed import CondensedGovernor, CondensedMPC
 from auvctl.controller.lpv import lpv_model
 from auvctl.controller.solve import CvxpySolve
 from auvctl.controller.velocity_form import (
@@ -109,6 +110,13 @@ class VelocityFormMPC:
     governor_margin : float
         Fraction by which the governor tightens the input, velocity and pitch bounds, so
         that ``r(k)`` lies strictly inside what (22) can reach and (22) keeps an interior.
+    formulation : {"sparse", "condensed"}
+        The stage-wise CVXPY problems (`auvctl.controller.velocity_form`) or the same
+        problems condensed (`auvctl.controller.condensed`).
+    skip_governor : bool
+        When the last ``y^d`` was reachable, first solve (22) with ``r = y^d(k)``: if that
+        is feasible, ``y^d(k)`` is reachable and is exactly the answer of (20), so the
+        governor's QP is skipped. Otherwise (20) is solved as usual.
     """
 
     qp_names = ("governor", "mpc")
@@ -124,26 +132,40 @@ class VelocityFormMPC:
         limits: ConstraintSet,
         solve: CvxpySolve | None = None,
         governor_margin: float = 0.01,
+        formulation: str = "sparse",
+        skip_governor: bool = True,
     ):
         self.vehicle, self.reference, self.Ts = vehicle, reference, float(Ts)
         self.N, self.Nu, self.weights, self.limits = N, Nu, weights, limits
         self.horizon = N
         self.solve = solve if solve is not None else CvxpySolve()
         Bnu = Ts * vehicle.M_inv
-        self.governor = ReachableReferenceProblem(
-            N, Nu, Bnu, limits.tightened(governor_margin), weights.P
-        )
-        self.mpc = VelocityMPCProblem(N, Nu, Bnu, limits, weights.R)
+        gov_limits = limits.tightened(governor_margin)
+        if formulation == "condensed":
+            self.governor = CondensedGovernor(N, Nu, Bnu, gov_limits, weights.P)
+            self.mpc = CondensedMPC(N, Nu, Bnu, limits, weights.Q1, weights.Q2, weights.R)
+        elif formulation == "sparse":
+            self.governor = ReachableReferenceProblem(N, Nu, Bnu, gov_limits, weights.P)
+            self.mpc = VelocityMPCProblem(N, Nu, Bnu, limits, weights.Q1, weights.Q2,
+                                          weights.R)
+        else:
+            raise ValueError(f"unknown formulation {formulation!r}")
+        self.formulation = formulation
         self.memory = PlanMemory(Nu)
         self.r_prev: Array | None = None
+        self.skip_governor = skip_governor
+        self._last_reachable = False
+
+    def _in_workspace(self, y_d: Array) -> bool:
+        lim = self.limits
+        return bool(np.all(y_d[:3] >= lim.box_lo) and np.all(y_d[:3] <= lim.box_hi))
 
     def reachable_reference(self, y_d: Array, x: Array) -> tuple[Array, SolveRecord, Array | None]:
-        """Solve (20) (parameters already set); fall back to ``r(k-1)``, then ``y(k)``."""
+        """Solve (20) (data already written); fall back to ``r(k-1)``, then ``y(k)``."""
         g = self.governor
-        g.y_d.value = y_d
         rec = self.solve(g.problem, g.variables)
         if rec.status in USABLE:
-            return np.asarray(g.r.value, dtype=float), rec, g.prediction.plan()
+            return g.reference(), rec, g.plan()
         rec.fallback = Fallback.PREVIOUS_REFERENCE
         r = self.r_prev if self.r_prev is not None else x[:6].copy()
         return r, rec, None
@@ -151,28 +173,42 @@ class VelocityFormMPC:
     def step(self, k: int, t: float, x: Array, x_prev: Array, tau_prev: Array) -> ControlStep:
         """One pass of Algorithm 1's loop; see the class docstring."""
         y_d = self.reference.at_step(k)
-        Q, _ = select_Q(y_d, self.reference.at_step(k - 1), self.weights)
+        _, use_Q2 = select_Q(y_d, self.reference.at_step(k - 1), self.weights)
         model = lpv_model(self.vehicle, x, self.Ts)
-        self.governor.prediction.update(model, x, x_prev, tau_prev)
-        r, rec_g, governor_plan = self.reachable_reference(y_d, x)
-        self.r_prev = r
-
         m = self.mpc
-        m.prediction.update(model, x, x_prev, tau_prev)
-        m.set_reference(r, Q)
-        rec_m = self.solve(m.problem, m.variables)
+        rec_m = None
+        governor_plan = None
+        if self.skip_governor and self._last_reachable and self._in_workspace(y_d):
+            # (22) with r = y^d: feasible exactly when y^d(k) is reachable, and then
+            # (y^d(k) being inside the workspace box) it is the minimiser of (20)
+            m.update(model, x, x_prev, tau_prev, y_d, use_Q2)
+            rec_m = self.solve(m.problem, m.variables)
+            if rec_m.status in USABLE:
+                r, rec_g = y_d, SolveRecord(status=SolveStatus.SKIPPED)
+            else:
+                rec_m = None
+        if rec_m is None:
+            self.governor.update(model, x, x_prev, tau_prev, y_d)
+            r, rec_g, governor_plan = self.reachable_reference(y_d, x)
+            m.update(model, x, x_prev, tau_prev, r, use_Q2)
+            rec_m = self.solve(m.problem, m.variables)
+        # a heuristic for the order of the solves only (exactness comes from the MPC test
+        # above), so a loose tolerance that absorbs solver accuracy is right here
+        self._last_reachable = bool(np.allclose(r, y_d, rtol=0.0, atol=1e-4))
+        self.r_prev = r
         degraded = False
         dnu = None
         if rec_m.status in USABLE:
-            plan = m.prediction.plan()
+            rec_m.objective = m.objective()
+            plan = m.plan()
             self.memory.store(plan)
             dtau = plan[0]
-            dnu = m.prediction.predicted_dnu()
+            dnu = m.predicted_dnu()
         elif governor_plan is not None:
             rec_m.fallback = Fallback.GOVERNOR_PLAN
             self.memory.store(governor_plan)
             dtau = governor_plan[0]
-            dnu = self.governor.prediction.predicted_dnu()
+            dnu = self.governor.predicted_dnu()
         else:
             shifted = self.memory.next_shifted()
             if shifted is not None:

@@ -1,0 +1,137 @@
+"""The baseline "MPC [31]" the paper compares against: positional LPV-MPC (SPEC §5).
+
+Same LPV model (16), same input and state constraints, but the positional prediction
+``x(k+j+1|k) = A x(k+j|k) + B tau(k+j|k)`` from ``x(k|k) = x(k)``, the cost
+``sum_{j=1}^{N} ||y(k+j|k) - y^d(k)||_Q^2 + sum_i ||Delta tau(k+i|k)||_R^2``, no terminal
+constraint and no governor. Without the velocity form it has no integral action, so
+persistent disturbances (current, buoyancy, wave bias) leave a steady-state offset.
+"""
+
+from __future__ import annotations
+
+import cvxpy as cp
+import numpy as np
+
+from auvctl.controller.base import ControlStep, Fallback, SolveStatus
+from auvctl.controller.lpv import LPVModel, lpv_model
+from auvctl.controller.solve import CvxpySolve
+from auvctl.controller.velocity_form import ConstraintSet, _sqrt_weight
+from auvctl.controller.velocity_mpc import MPCWeights, PlanMemory, select_Q
+from auvctl.kinematics import Array
+from auvctl.reference import Reference
+from auvctl.vehicle import Vehicle
+
+USABLE = (SolveStatus.OPTIMAL, SolveStatus.INACCURATE)
+
+
+class PositionalMPCProblem:
+    """The baseline QP, compiled once; per-step data are parameters (DPP).
+
+    Parameters
+    ----------
+    N, Nu : int
+        Prediction and control horizons (the input is held after ``Nu``).
+    Bnu : (6, 6) array
+        ``Ts M^-1``.
+    limits : ConstraintSet
+    R : (6, 6) array
+    """
+
+    def __init__(self, N: int, Nu: int, Bnu: Array, limits: ConstraintSet, R: Array):
+        self.N, self.Nu = N, Nu
+        self.tau = cp.Variable((Nu, 6), name="tau")  # tau(k+i|k), i = 0..Nu-1
+        self.x = cp.Variable((N, 12), name="x")  # x(k+j|k), j = 1..N
+        self.TsJ1_T = cp.Parameter((3, 3), name="TsJ1_T")
+        self.TsJ2_T = cp.Parameter((3, 3), name="TsJ2_T")
+        self.Ad_T = cp.Parameter((6, 6), name="Ad_T")
+        self.x1_free = cp.Parameter(12, name="x1_free")  # A x(k)
+        self.tau_prev = cp.Parameter(6, name="tau_prev")
+        self.LQ = cp.Parameter((6, 6), name="LQ")
+        self.yd_LQ = cp.Parameter(6, name="yd_LQ")  # y^d(k)^T L, kept DPP (see VelocityMPC)
+        x, tau, BT = self.x, self.tau, Bnu.T
+        # inputs for j = 0..N-1: the last planned input is held after Nu
+        tau_seq = cp.vstack([tau[min(j, Nu - 1)] for j in range(N)])
+        c = [
+            x[0, :6] == self.x1_free[:6],
+            x[0, 6:] == self.x1_free[6:] + tau[0] @ BT,
+        ]
+        if N > 1:
+            c += [
+                x[1:, 0:3] == x[:-1, 0:3] + x[:-1, 6:9] @ self.TsJ1_T,
+                x[1:, 3:6] == x[:-1, 3:6] + x[:-1, 9:12] @ self.TsJ2_T,
+                x[1:, 6:] == x[:-1, 6:] @ self.Ad_T + tau_seq[1:] @ BT,
+            ]
+        tmax = limits.tau_max[None, :]
+        vmax = limits.velocity_max[None, :]
+        c += [tau <= tmax, tau >= -tmax, x[:, 6:9] <= vmax, x[:, 6:9] >= -vmax,
+              x[:, 4] <= limits.theta_max, x[:, 4] >= -limits.theta_max]
+        dtau = cp.vstack([tau[0] - self.tau_prev, tau[1:] - tau[:-1]]) if Nu > 1 else (
+            cp.reshape(tau[0] - self.tau_prev, (1, 6), order="C"))
+        tracking = cp.sum_squares(x[:, :6] @ self.LQ - self.yd_LQ[None, :])
+        effort = cp.sum_squares(dtau @ _sqrt_weight(R))
+        self.problem = cp.Problem(cp.Minimize(tracking + effort), c)
+        self.variables = [self.tau]
+
+    def update(self, model: LPVModel, x: Array, tau_prev: Array, y_d: Array, Q: Array) -> None:
+        """Write one step's data into the parameters."""
+        free = np.empty(12)
+        free[:3] = x[:3] + model.TsJ1 @ x[6:9]
+        free[3:6] = x[3:6] + model.TsJ2 @ x[9:12]
+        free[6:] = model.Ad @ x[6:]
+        L = _sqrt_weight(Q)
+        self.TsJ1_T.value = model.TsJ1.T
+        self.TsJ2_T.value = model.TsJ2.T
+        self.Ad_T.value = model.Ad.T
+        self.x1_free.value = free
+        self.tau_prev.value = tau_prev
+        self.LQ.value = L
+        self.yd_LQ.value = y_d @ L
+
+    def predicted_dnu(self, nu_k: Array) -> Array:
+        """``Delta nu(k+j|k)``, ``j = 1..N``, from the predicted velocities."""
+        nu = np.vstack((nu_k[None, :], self.x.value[:, 6:]))
+        return np.diff(nu, axis=0)
+
+
+class BaselineMPC:
+    """Positional LPV-MPC, "MPC [31]" (SPEC §5), with Algorithm 1's Q switching.
+
+    Parameters are as for `VelocityFormMPC`; ``weights.P`` is unused.
+    """
+
+    qp_names = ("mpc",)
+
+    def __init__(self, vehicle: Vehicle, reference: Reference, Ts: float, N: int, Nu: int,
+                 weights: MPCWeights, limits: ConstraintSet, solve: CvxpySolve | None = None):
+        self.vehicle, self.reference, self.Ts = vehicle, reference, float(Ts)
+        self.N, self.Nu, self.weights, self.limits = N, Nu, weights, limits
+        self.horizon = N
+        self.solve = solve if solve is not None else CvxpySolve()
+        self.mpc = PositionalMPCProblem(N, Nu, Ts * vehicle.M_inv, limits, weights.R)
+        self.memory = PlanMemory(Nu)
+
+    def step(self, k: int, t: float, x: Array, x_prev: Array, tau_prev: Array) -> ControlStep:
+        y_d = self.reference.at_step(k)
+        Q, _ = select_Q(y_d, self.reference.at_step(k - 1), self.weights)
+        model = lpv_model(self.vehicle, x, self.Ts)
+        self.mpc.update(model, x, tau_prev, y_d, Q)
+        rec = self.solve(self.mpc.problem, self.mpc.variables)
+        degraded, dnu = False, None
+        if rec.status in USABLE:
+            plan = np.asarray(self.mpc.tau.value, dtype=float)
+            # keep the plan as increments so the shifted-plan fallback is shared
+            self.memory.store(np.diff(np.vstack((tau_prev[None, :], plan)), axis=0))
+            tau = plan[0]
+            dnu = self.mpc.predicted_dnu(x[6:])
+        else:
+            shifted = self.memory.next_shifted()
+            if shifted is not None:
+                rec.fallback = Fallback.SHIFTED_PLAN
+                tau = tau_prev + shifted
+            else:
+                rec.fallback = Fallback.HOLD
+                tau = tau_prev.copy()
+                degraded = True
+        tmax = self.limits.tau_max
+        return ControlStep(tau=np.clip(tau, -tmax, tmax), desired=y_d, reachable=y_d.copy(),
+                           solves={"mpc": rec}, dnu=dnu, degraded=degraded)

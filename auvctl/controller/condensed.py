@@ -1,0 +1,245 @@
+"""Condensed form of the same two QPs: the prediction (17) eliminated into matrices.
+
+With ``u = vec(Delta U)`` (``Nu * 6`` entries, row-major: step-major, DoF-minor), the
+velocity-form prediction gives, for ``j = 1..N``::
+
+    Delta x(k+j|k) = A^j Delta x(k) + sum_{i < min(j, Nu)} A^(j-1-i) B Delta tau_i
+    x(k+j|k)       = x(k) + sum_{l<=j} Delta x(k+l|k)                 (running sums)
+
+so every predicted state is ``f + Gamma u`` with ``Gamma`` block-Toeplitz in
+``S_m = A^m B`` and its cumulative sums. Both problems then become one small dense QP::
+
+    min ||W u + w||^2   s.t.   G u <= h,   E u = e
+
+which CVXPY compiles once (``W, w, G, h, E, e`` are parameters, DPP) and which suits dense
+active-set solvers (DAQP) as well as Clarabel. The numbers in the matrices are computed in
+numpy each step. The problems are the same as those of `auvctl.controller.velocity_form`;
+the test suite checks that both formulations give the same plans.
+"""
+
+from __future__ import annotations
+
+import cvxpy as cp
+import numpy as np
+
+from auvctl.controller.lpv import LPVModel
+from auvctl.controller.velocity_form import ConstraintSet
+from auvctl.kinematics import Array
+
+
+def _chol_upper(H: Array) -> Array:
+    """``W`` with ``W^T W = H`` for symmetric positive definite ``H``."""
+    return np.linalg.cholesky(0.5 * (H + H.T)).T
+
+
+class CondensedPrediction:
+    """Prediction matrices of the velocity form (17) at one step.
+
+    Parameters
+    ----------
+    N, Nu : int
+    Bnu : (6, 6) array
+        ``Ts M^-1``.
+    """
+
+    def __init__(self, N: int, Nu: int, Bnu: Array):
+        self.N, self.Nu = N, Nu
+        self.Bnu = Bnu
+        j = np.arange(1, N + 1)[:, None]
+        i = np.arange(Nu)[None, :]
+        m = j - 1 - i  # power of A multiplying B for input i at stage j
+        # index into a stack whose entry 0 is a zero block (input not yet applied)
+        self._idx = np.where(m >= 0, m + 1, 0)
+        # tau(k+i|k) = tau(k-1) + T u
+        self.T = np.kron(np.tril(np.ones((Nu, Nu))), np.eye(6))
+
+    def update(self, model: LPVModel, x: Array, x_prev: Array) -> None:
+        """Compute ``f`` and ``Gamma`` for the states and state increments.
+
+        Sets ``X_free`` (N, 12), ``Gx`` (12N, 6Nu) for ``x(k+j|k)`` and ``DX_free``,
+        ``Gdx`` for ``Delta x(k+j|k)``.
+        """
+        N, Nu = self.N, self.Nu
+        A = model.A
+        B = np.zeros((12, 6))
+        B[6:] = model.Bnu
+        S = np.empty((N + 1, 12, 6))
+        S[0] = 0.0
+        Am_dx = np.empty((N, 12))  # A^j Delta x(k), j = 1..N
+        Sm = B
+        dx = A @ (x - x_prev)
+        for m in range(N):
+            S[m + 1] = Sm
+            Am_dx[m] = dx
+            Sm = A @ Sm
+            dx = A @ dx
+        C = np.cumsum(S, axis=0)  # C[m+1] = sum_{m' <= m} S_m'
+        # (N, Nu, 12, 6) -> (N, 12, Nu, 6) -> (12N, 6Nu)
+        self.Gdx = S[self._idx].transpose(0, 2, 1, 3).reshape(12 * N, 6 * Nu)
+        self.Gx = C[self._idx].transpose(0, 2, 1, 3).reshape(12 * N, 6 * Nu)
+        self.DX_free = Am_dx
+        self.X_free = x[None, :] + np.cumsum(Am_dx, axis=0)
+
+    def rows(self, what: str, j: slice | int, cols: slice) -> tuple[Array, Array]:
+        """``(Gamma, f)`` of state (``"x"``) or increment (``"dx"``) entries ``cols`` at
+        stages ``j`` (0-based: 0 is ``k+1``), flattened stage-major."""
+        G = self.Gx if what == "x" else self.Gdx
+        f = self.X_free if what == "x" else self.DX_free
+        G3 = G.reshape(self.N, 12, -1)[j, cols]
+        f2 = f[j, cols]
+        return G3.reshape(-1, G.shape[1]), np.ravel(f2)
+
+
+class DenseQP:
+    """``min ||W u + w||^2  s.t.  G u <= h,  E u = e``, compiled once in CVXPY.
+
+    Parameters
+    ----------
+    n : int
+        Number of decision variables.
+    m_ineq, m_eq : int
+        Number of inequality and equality rows.
+    """
+
+    def __init__(self, n: int, m_ineq: int, m_eq: int):
+        self.u = cp.Variable(n, name="u")
+        self.W = cp.Parameter((n, n), name="W")
+        self.w = cp.Parameter(n, name="w")
+        self.G = cp.Parameter((m_ineq, n), name="G")
+        self.h = cp.Parameter(m_ineq, name="h")
+        cons = [self.G @ self.u <= self.h]
+        if m_eq:
+            self.E = cp.Parameter((m_eq, n), name="E")
+            self.e = cp.Parameter(m_eq, name="e")
+            cons.append(self.E @ self.u == self.e)
+        self.problem = cp.Problem(cp.Minimize(cp.sum_squares(self.W @ self.u + self.w)), cons)
+        self.variables = [self.u]
+
+
+class _CondensedBase:
+    """Shared constraint rows of both condensed problems."""
+
+    def __init__(self, N: int, Nu: int, Bnu: Array, limits: ConstraintSet, n_extra_ineq: int,
+                 n_eq: int):
+        self.N, self.Nu, self.limits = N, Nu, limits
+        self.pred = CondensedPrediction(N, Nu, Bnu)
+        n_ineq = 2 * 6 * Nu + 2 * 3 * N + 2 * N + n_extra_ineq
+        self.qp = DenseQP(6 * Nu, n_ineq, n_eq)
+        self.problem = self.qp.problem
+        self.tmax_t = np.tile(limits.tau_max, Nu)
+        self.vmax_t = np.tile(limits.velocity_max, N)
+
+    def _bounds(self, tau_prev: Array) -> tuple[list[Array], list[Array]]:
+        """Input, velocity and pitch bounds as ``G u <= h`` rows."""
+        p = self.pred
+        tp = np.tile(tau_prev, self.Nu)
+        Gv, fv = p.rows("x", slice(None), slice(6, 9))
+        Gt, ft = p.rows("x", slice(None), slice(4, 5))
+        th = self.limits.theta_max
+        G = [p.T, -p.T, Gv, -Gv, Gt, -Gt]
+        h = [self.tmax_t - tp, self.tmax_t + tp, self.vmax_t - fv, self.vmax_t + fv,
+             th - ft, th + ft]
+        return G, h
+
+    def _terminal_velocity(self) -> tuple[Array, Array]:
+        """``Delta nu(k+N|k) = 0`` as ``E u = e``."""
+        G, f = self.pred.rows("dx", self.N - 1, slice(6, 12))
+        return G, -f
+
+    def plan(self) -> Array:
+        """The optimal ``Delta U`` as (Nu, 6)."""
+        return np.asarray(self.qp.u.value, dtype=float).reshape(self.Nu, 6)
+
+    def predicted_dnu(self) -> Array:
+        """Predicted ``Delta nu(k+j|k)``, ``j = 1..N``, (N, 6)."""
+        p = self.pred
+        dx = p.DX_free + (p.Gdx @ self.qp.u.value).reshape(self.N, 12)
+        return dx[:, 6:]
+
+    @property
+    def variables(self) -> list[cp.Variable]:
+        return self.qp.variables
+
+
+class CondensedGovernor(_CondensedBase):
+    """Eq. (20) in condensed form: ``r = y(k+N|k) = f_N + Gamma_N u`` is eliminated.
+
+    A tiny term ``eps ||u / tau_max||^2`` makes the plan unique (the objective alone fixes
+    only ``r``); the sparse form carries the same term, so both agree.
+    """
+
+    def __init__(self, N: int, Nu: int, Bnu: Array, limits: ConstraintSet, P: Array,
+                 eps: float = 1e-8):
+        lo, hi = limits.box_lo, limits.box_hi
+        self.box_rows = [(i, +1, hi[i]) for i in range(3) if np.isfinite(hi[i])]
+        self.box_rows += [(i, -1, -lo[i]) for i in range(3) if np.isfinite(lo[i])]
+        super().__init__(N, Nu, Bnu, limits, len(self.box_rows), 6)
+        self.LP_T = np.linalg.cholesky(0.5 * (P + P.T)).T
+        self.reg = eps * np.diag(1.0 / np.tile(limits.tau_max, Nu) ** 2)
+
+    def update(self, model: LPVModel, x: Array, x_prev: Array, tau_prev: Array,
+               y_d: Array) -> None:
+        p = self.pred
+        p.update(model, x, x_prev)
+        GN, fN = p.rows("x", self.N - 1, slice(0, 6))
+        self._GN, self._fN = GN, fN
+        G, h = self._bounds(tau_prev)
+        for i, sign, b in self.box_rows:
+            G.append(sign * GN[i : i + 1])
+            h.append(np.array([b - sign * fN[i]]))
+        # ||L^T (f_N + G_N u - y_d)||^2 + u^T reg u  as ||W u + w||^2
+        M = self.LP_T @ GN
+        c = self.LP_T @ (fN - y_d)
+        H = M.T @ M + self.reg
+        W = _chol_upper(H)
+        self.qp.W.value = W
+        self.qp.w.value = np.linalg.solve(W.T, M.T @ c)
+        self._const = float(c @ c - self.qp.w.value @ self.qp.w.value)
+        self.qp.G.value = np.vstack(G)
+        self.qp.h.value = np.concatenate(h)
+        self.qp.E.value, self.qp.e.value = self._terminal_velocity()
+
+    def reference(self) -> Array:
+        """``r(k) = y(k+N|k)`` of the solution."""
+        return self._fN + self._GN @ self.qp.u.value
+
+    def objective(self) -> float:
+        return float(self.problem.value) + self._const
+
+
+class CondensedMPC(_CondensedBase):
+    """Eqs. (21)-(22) in condensed form, ``r(k)`` fixed."""
+
+    def __init__(self, N: int, Nu: int, Bnu: Array, limits: ConstraintSet, Q1: Array,
+                 Q2: Array, R: Array):
+        super().__init__(N, Nu, Bnu, limits, 0, 12)
+        self.Q1, self.Q2 = 0.5 * (Q1 + Q1.T), 0.5 * (Q2 + Q2.T)
+        self.Rbar = np.kron(np.eye(Nu), 0.5 * (R + R.T))
+
+    def update(self, model: LPVModel, x: Array, x_prev: Array, tau_prev: Array, r: Array,
+               use_Q2: bool) -> None:
+        """Write one step's data, ``r(k)`` and Algorithm 1's choice of ``Q2`` over ``Q1``."""
+        Q = self.Q2 if use_Q2 else self.Q1
+        p = self.pred
+        p.update(model, x, x_prev)
+        N = self.N
+        Gy, fy = p.rows("x", slice(0, N - 1), slice(0, 6))
+        ey = fy - np.tile(r, N - 1)
+        Qbar = np.kron(np.eye(N - 1), Q)
+        QG = Qbar @ Gy
+        H = Gy.T @ QG + self.Rbar
+        W = _chol_upper(H)
+        self.qp.W.value = W
+        self.qp.w.value = np.linalg.solve(W.T, QG.T @ ey)
+        self._const = float(ey @ Qbar @ ey - self.qp.w.value @ self.qp.w.value)
+        G, h = self._bounds(tau_prev)
+        self.qp.G.value = np.vstack(G)
+        self.qp.h.value = np.concatenate(h)
+        GN, fN = p.rows("x", N - 1, slice(0, 6))
+        Ev, ev = self._terminal_velocity()
+        self.qp.E.value = np.vstack((GN, Ev))
+        self.qp.e.value = np.concatenate((r - fN, ev))
+
+    def objective(self) -> float:
+        """The cost (21) of the solution (the constant dropped by condensing added back)."""
+        return float(self.problem.value) + self._const
