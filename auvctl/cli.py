@@ -234,6 +234,24 @@ def _output_path(output: Path | None, name: str, from_log: Path | None) -> Path:
     return path
 
 
+LATEST = "run.h5"
+
+
+def _link_latest(path: Path) -> None:
+    """Point ``outputs/run.h5`` at the newest default log, so that ``auvctl plot
+    outputs/run.h5`` shows the last simulation whatever its scenario."""
+    latest = path.with_name(LATEST)
+    if latest.resolve() == path.resolve():
+        return
+    tmp = latest.with_name(f".{LATEST}.{os.getpid()}.tmp")
+    try:
+        tmp.unlink(missing_ok=True)
+        os.symlink(path.name, tmp)
+        os.replace(tmp, latest)
+    except OSError:  # no symlinks here (some file systems): keep the logs, skip the link
+        tmp.unlink(missing_ok=True)
+
+
 def _load(scenario: str | None, overrides: list[str], from_log: Path | None) -> Any:
     from auvctl.scenario import load_scenario, scenario_from_dict
     from auvctl.validation import parse_toml
@@ -275,7 +293,8 @@ def simulate(
     output: Annotated[
         Path | None,
         typer.Option("--output", "-o", help="Log file to write (a folder: "
-                     "<folder>/<scenario name>.h5). Default: outputs/<scenario name>.h5.",
+                     "<folder>/<scenario name>.h5). Default: outputs/<scenario name>.h5, "
+                     "with outputs/run.h5 pointing at the newest.",
                      show_default=False),
     ] = None,
     seed: Annotated[
@@ -323,6 +342,8 @@ def simulate(
         except KeyboardInterrupt:
             fail(f"interrupted while writing the log; {path} was not written "
                  "(an existing file of that name is unchanged)", EXIT_INTERRUPTED)
+        if output is None:
+            _link_latest(path)
     if result.stop_reason.startswith("interrupted"):
         err.print(f"[yellow]{escape(result.stop_reason)}: partial log "
                   f"({result.n} rows, complete = false) written to {escape(str(path))}[/]")

@@ -399,6 +399,19 @@ def test_python_m_auvctl_by_name_from_another_folder_writes_outputs(tmp_path):
     assert read_log(tmp_path / "outputs" / "case2_test1.h5").n == 11
 
 
+def test_design_card_sequence_simulate_then_plot_outputs_run_h5(tmp_path, monkeypatch):
+    """`auvctl simulate <scenario>` then `auvctl plot outputs/run.h5`: run.h5 is the newest
+    default log, whichever scenario it came from."""
+    monkeypatch.chdir(tmp_path)
+    for name in ("case2_test2", "case2_test1"):
+        assert invoke("simulate", name, "--set", "simulation.duration=1", "--quiet").exit_code == 0
+        latest = read_log(tmp_path / "outputs" / "run.h5")
+        assert latest.metadata["scenario_name"] == name
+    result = invoke("plot", "outputs/run.h5")
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "outputs" / "run-figures" / "fig9_xy.png").stat().st_size > 0
+
+
 def test_real_process_user_error_has_no_traceback(tmp_path):
     proc = subprocess.run(
         [sys.executable, "-m", "auvctl", "simulate", "case2_test1", "--set", "controller.N=1"],
