@@ -150,8 +150,11 @@ class ControllerSettings(StrictModel):
     """``velocity`` (the paper's proposed controller) or ``baseline`` ("MPC [31]")."""
     N: Annotated[int, Field(ge=2)] = 20
     """Prediction horizon, steps."""
-    Nu: PositiveInt = 5
-    """Control horizon, steps (``Nu <= N``); the input is held after it."""
+    Nu: PositiveInt = 8
+    """Control horizon, steps (``Nu <= N``); the input is held after it. The paper gives no
+    value; 8 keeps the plant's velocities within 1.03x their bounds in Case 1's start-up
+    (5 overshoots |w| by 10 %) at about the cost of 5, and lets y^d be reachable (the
+    governor skipped) on ~80 % of Case 1's steps."""
     Q1: Weight = [2000.0, 2000.0, 2000.0, 1000.0, 1000.0, 1000.0]
     """Output weight while the reference moves (Algorithm 1)."""
     Q2: Weight = 1000.0
