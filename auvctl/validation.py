@@ -16,9 +16,11 @@ M = TypeVar("M", bound=BaseModel)
 
 
 class StrictModel(BaseModel):
-    """Base of every settings model: unknown keys are errors, NaN and inf are rejected."""
+    """Base of every settings model: unknown keys are errors, NaN and inf are rejected, and
+    types are strict (TOML has types: ``"0.1"`` is not a number, ``"yes"`` not a boolean,
+    ``5.0`` not a count; an integer is still accepted where a real number is expected)."""
 
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True, strict=True)
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:
