@@ -23,6 +23,7 @@ import tomli_w
 from pydantic import (
     Field,
     NonNegativeFloat,
+    NonNegativeInt,
     PositiveFloat,
     PositiveInt,
     ValidationInfo,
@@ -75,8 +76,8 @@ class SimulationSettings(StrictModel):
     """Control step, s."""
     substeps: PositiveInt = 10
     """RK4 steps per control interval (the wave model advances at the same sub-step)."""
-    seed: int = 0
-    """Seed of the run's single random generator."""
+    seed: NonNegativeInt = 0
+    """Seed of the run's single random generator (numpy takes no negative seed)."""
 
     @property
     def steps(self) -> int:
