@@ -32,7 +32,7 @@ from pydantic import (
 )
 
 from auvctl.errors import InputError, Problem
-from auvctl.validation import StrictModel, parse_toml, read_toml, validate
+from auvctl.validation import KeyedValueError, StrictModel, parse_toml, read_toml, validate
 
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
 Vec6 = Annotated[list[float], Field(min_length=6, max_length=6)]
@@ -168,7 +168,7 @@ class ControllerSettings(StrictModel):
     @model_validator(mode="after")
     def _check(self) -> ControllerSettings:
         if self.Nu > self.N:
-            raise ValueError(f"Nu = {self.Nu} must not exceed N = {self.N}")
+            raise KeyedValueError("Nu", f"Nu = {self.Nu} must not exceed N = {self.N}")
         return self
 
     @field_validator("Q1", "Q2", "R", "P")
