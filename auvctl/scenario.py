@@ -21,11 +21,13 @@ from typing import Annotated, Any, Literal
 import numpy as np
 import tomli_w
 from pydantic import (
+    Discriminator,
     Field,
     NonNegativeFloat,
     NonNegativeInt,
     PositiveFloat,
     PositiveInt,
+    Tag,
     ValidationInfo,
     field_validator,
     model_validator,
@@ -38,8 +40,23 @@ Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
 Vec6 = Annotated[list[float], Field(min_length=6, max_length=6)]
 PositiveVec3 = Annotated[list[PositiveFloat], Field(min_length=3, max_length=3)]
 PositiveVec6 = Annotated[list[PositiveFloat], Field(min_length=6, max_length=6)]
+
+
+def _weight_form(value: Any) -> str:
+    """Which form of `Weight` a value is written in, from its shape alone (a list of lists
+    is a matrix), so that a bad entry is reported for that form only, at its index."""
+    if isinstance(value, list):
+        return "matrix" if value and all(isinstance(r, list) for r in value) else "diagonal"
+    return "scalar"
+
+
 #: A weight matrix: a scalar (times I), a diagonal of six entries, or a full 6x6 matrix.
-Weight = float | Vec6 | Annotated[list[Vec6], Field(min_length=6, max_length=6)]
+Weight = Annotated[
+    Annotated[float, Tag("scalar")]
+    | Annotated[Vec6, Tag("diagonal")]
+    | Annotated[list[Vec6], Field(min_length=6, max_length=6), Tag("matrix")],
+    Discriminator(_weight_form),
+]
 
 PI_6 = math.pi / 6
 
@@ -189,7 +206,12 @@ class LimitSettings(StrictModel):
     """``|theta|`` bound, rad (below pi/2, where J(eta) is singular)."""
 
 
-Interval = float | Annotated[list[float], Field(min_length=2, max_length=2)]
+#: A workspace extent: a half-width (``|x| <= a``) or ``[min, max]``, told apart by shape.
+Interval = Annotated[
+    Annotated[float, Tag("half-width")]
+    | Annotated[list[float], Field(min_length=2, max_length=2), Tag("bounds")],
+    Discriminator(lambda v: "bounds" if isinstance(v, list) else "half-width"),
+]
 
 
 class WorkspaceSettings(StrictModel):
