@@ -59,6 +59,8 @@ Weight = Annotated[
 ]
 
 PI_6 = math.pi / 6
+#: most control steps in one run (a run's arrays are allocated before it starts)
+MAX_STEPS = 1_000_000
 
 
 def weight_matrix(w: Weight) -> np.ndarray:
@@ -100,6 +102,15 @@ class SimulationSettings(StrictModel):
     def steps(self) -> int:
         """Number of control intervals, ``round(duration / Ts)``."""
         return max(1, round(self.duration / self.Ts))
+
+    @model_validator(mode="after")
+    def _not_too_many_steps(self) -> SimulationSettings:
+        # the run's arrays are allocated up front (the prediction alone is steps x N x 6)
+        if not self.duration / self.Ts <= MAX_STEPS:  # also when the ratio overflows to inf
+            raise KeyedValueError(
+                "duration", f"duration / Ts = {self.duration / self.Ts:.4g} steps; at most "
+                            f"{MAX_STEPS:,} steps are simulated in one run")
+        return self
 
 
 class InitialState(StrictModel):
