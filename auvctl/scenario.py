@@ -121,6 +121,14 @@ class InitialState(StrictModel):
     nu: Vec6 = [0.0] * 6
     """``[u, v, w, p, q, r]`` in m/s and rad/s."""
 
+    @field_validator("eta")
+    @classmethod
+    def _pitch_below_pi_2(cls, eta: list[float]) -> list[float]:
+        if abs(eta[4]) >= math.pi / 2:
+            raise ValueError(f"theta = eta[4] = {eta[4]:g} rad: |theta| must be below pi/2, "
+                             "where J(eta) is singular")
+        return eta
+
 
 class DockingSettings(StrictModel):
     """Docking transition, eqs. (18)-(19)."""
