@@ -9,6 +9,7 @@ overrides ``KEY=VALUE`` in TOML value syntax.
 from __future__ import annotations
 
 import copy
+import functools
 import math
 import tomllib
 import warnings
@@ -293,13 +294,52 @@ class DisturbanceSettings(StrictModel):
     waves: WaveSettings = WaveSettings()
 
 
+@functools.cache
+def qp_solvers() -> tuple[str, ...]:
+    """Installed CVXPY solvers that can solve the controller's QPs: CVXPY's QP solvers, and
+    its conic solvers with second-order cones (CVXPY passes them the QP as a cone program).
+    An LP-only solver such as ``SCIPY`` is installed with CVXPY but is not one of them."""
+    import cvxpy as cp
+    from cvxpy.constraints import SOC
+    from cvxpy.reductions.solvers.defines import QP_SOLVERS, SOLVER_MAP_CONIC
+
+    def takes_qp(name: str) -> bool:
+        conic = SOLVER_MAP_CONIC.get(name)
+        return name in QP_SOLVERS or (conic is not None and SOC in conic.SUPPORTED_CONSTRAINTS)
+
+    return tuple(sorted(n for n in cp.installed_solvers() if takes_qp(n)))
+
+
+@functools.lru_cache(maxsize=64)
+def _rejected_options(name: str, options: tuple[tuple[str, Any], ...]) -> str | None:
+    """Why ``name`` cannot solve a two-variable QP with ``options`` (None: it can).
+
+    Solver options are each solver's own; trying them on a trivial QP is the one check
+    that works for all, and it turns what would fail every step of a run into one error.
+    """
+    import cvxpy as cp
+
+    from auvctl.controller.solve import DEFAULT_OPTIONS
+
+    x = cp.Variable(2)
+    problem = cp.Problem(cp.Minimize(cp.sum_squares(x - 1.0)), [x <= 0.5])
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            problem.solve(solver=name, **{**DEFAULT_OPTIONS.get(name, {}), **dict(options)})
+    except Exception as exc:  # each solver raises its own types for a bad setting
+        return str(exc).strip() or type(exc).__name__
+    return None
+
+
 class SolverSettings(StrictModel):
     """QP solver used by CVXPY for both problems."""
 
     name: str = "CLARABEL"
-    """Any installed CVXPY QP solver (``CLARABEL``, ``OSQP``, ``PIQP``, ...)."""
+    """Any installed CVXPY QP solver (``CLARABEL``, ``OSQP``, ``PIQP``, ...; see
+    `qp_solvers`), in any case."""
     options: dict[str, float | int | bool | str] = {}
-    """Passed to the solver as keyword arguments."""
+    """Passed to the solver as keyword arguments; checked on a trivial QP when loaded."""
     formulation: Literal["sparse", "condensed"] = "sparse"
     """``sparse``: the stage-wise CVXPY problems that read like the paper; ``condensed``:
     the same QPs with the prediction eliminated (small dense QPs for active-set solvers)."""
@@ -308,6 +348,25 @@ class SolverSettings(StrictModel):
     governor_margin: Annotated[float, Field(ge=0, lt=0.5)] = 0.01
     """Fraction by which the governor (20) tightens the input, velocity and pitch bounds so
     that (22) keeps an interior around ``r(k)``."""
+
+    @field_validator("name")
+    @classmethod
+    def _installed(cls, name: str) -> str:
+        # an unknown name would make every solve fail, and every step fall back
+        name = name.strip().upper()
+        if name not in qp_solvers():
+            raise ValueError(f"{name!r} is not an installed CVXPY solver for QPs; installed: "
+                             f"{', '.join(qp_solvers())}")
+        return name
+
+    @model_validator(mode="after")
+    def _options_accepted(self) -> SolverSettings:
+        if self.options:
+            why = _rejected_options(self.name, tuple(sorted(self.options.items())))
+            if why is not None:
+                raise KeyedValueError("options", f"{self.name} does not solve a trivial QP "
+                                                 f"with these options: {why}")
+        return self
 
 
 class Scenario(StrictModel):
