@@ -76,7 +76,7 @@ class CvxpySolve:
                 # an inaccurate solve is reported in the record, not as a Python warning
                 warnings.simplefilter("ignore", UserWarning)
                 problem.solve(solver=self.solver, warm_start=True, **self.options)
-        except (cp.error.SolverError, ValueError, ArithmeticError) as exc:
+        except Exception as exc:  # SPEC §5: a raising solver (any type) does not end the run
             rec = SolveRecord(status=SolveStatus.ERROR, time=time.perf_counter() - t0)
             rec.message = str(exc)  # type: ignore[attr-defined]
             return rec
