@@ -350,9 +350,25 @@ def simulate(
         raise typer.Exit(EXIT_INTERRUPTED)
     if not quiet:
         _print_summary(result, path)
+    _warn_solver_faults(result)
     if not result.complete:
         fail(f"the run stopped early: {result.stop_reason}; partial log ({result.n} rows, "
              f"complete = false) written to {path}", EXIT_FAILED)
+
+
+def _warn_solver_faults(result: Any) -> None:
+    """Say on stderr, also with --quiet, when solves were replaced by fallbacks and when
+    the run was degraded (no plan left, the input held): the run completed, but not as
+    the controller meant it to."""
+    counts = {qp: c for qp, c in result.fallback_count().items() if c}
+    if counts:
+        each = ", ".join(f"{qp} {c}" for qp, c in counts.items())
+        warn(f"solver fallbacks on {each} of {result.n} steps (see /solver/<qp>/fallback "
+             "in the log)")
+    degraded = int(result.degraded.sum())
+    if degraded:
+        warn(f"degraded run: on {degraded} of {result.n} steps no plan was left and the "
+             "previous input was held (see /state/degraded in the log)")
 
 
 def _report_warnings(caught: list[warnings.WarningMessage]) -> None:
