@@ -29,7 +29,7 @@ from typer.testing import CliRunner
 import auvctl.cli as cli
 import auvctl.run
 from auvctl.errors import InputError
-from auvctl.scenario import load_scenario, scenario_dir, scenario_from_text
+from auvctl.scenario import load_scenario, scenario_from_text
 from auvctl.vehicle import DATA_DIR
 
 runner = CliRunner()
@@ -713,3 +713,170 @@ def test_cli_summary_reports_fallbacks_and_a_degraded_run(tmp_path, monkeypatch,
         assert np.count_nonzero(f["state/degraded"][()]) == 7
         tau = f["input/tau"][()]
     assert np.all(np.abs(tau) <= np.array([600.0, 600, 600, 300, 300, 300]))
+
+
+# ---------------------------------------------------------------------------------------
+# 4. plant faults: runs that really diverge, through the CLI
+#
+# RK4 is stable for h * |lambda| below about 2.79. The quadratic pitch and yaw damping of
+# the Naminow-D, M_|q|q = N_|r|r = -4127 N m s^2 against I + added inertia of about 300
+# kg m^2, linearises to lambda = -2 * 4127 / 300 * |q| ~ -27 |q| 1/s, so a coarse sub-step
+# (a large Ts with few substeps, a plausible user mistake) leaves the stability region as
+# soon as the vehicle turns: the simulated state grows without bound.
+
+DIVERGING = {
+    # no sub-steps at Ts = 0.3 s: pitch oscillates with a growing amplitude to pi/2
+    "theta": (["simulation.Ts=0.3", "simulation.substeps=1", "simulation.duration=30"],
+              "|theta| reached pi/2"),
+    # h = 1/3 s while yawing at 1 rad/s: h |lambda| ~ 9, the state overflows in one step
+    "non-finite": (["simulation.Ts=1.0", "simulation.substeps=3", "simulation.duration=30",
+                    "initial.nu=[0.0, 0.0, 0.0, 0.0, 0.0, 1.0]"], "non-finite state"),
+}
+
+
+@pytest.mark.parametrize("kind", list(DIVERGING))
+def test_a_diverging_run_stops_with_its_reason_and_writes_the_partial_log(tmp_path, kind):
+    overrides, reason = DIVERGING[kind]
+    path = tmp_path / "diverged.h5"
+    args = [a for o in [*overrides, "controller.N=6", "controller.Nu=3"] for a in ("--set", o)]
+    result = invoke("simulate", "case2_test1", *args, "-o", path)
+    assert_user_error(result, "stopped early", reason, str(path), code=1)
+    with h5py.File(path) as f:
+        assert bool(f.attrs["complete"]) is False
+        stop = f.attrs["stop_reason"]
+        n = f["time"].shape[0]
+        eta = f["state/eta"][()]
+        time = f["time"][()]
+        assert all(f[name].shape[0] == n for name in ("state/nu", "input/tau",
+                                                      "solver/mpc/fallback", "state/degraded"))
+    assert stop.startswith(reason)
+    Ts = float(overrides[0].split("=")[1])
+    assert n < round(30 / Ts) + 1  # it did stop early
+    assert f"t = {n * Ts:.3f} s" in stop  # the state at t_n, the first row not logged
+    np.testing.assert_allclose(time, Ts * np.arange(n), atol=1e-9)
+    # every logged row is a state the run really had: finite, below the singularity
+    assert np.all(np.isfinite(eta)) and np.all(np.abs(eta[:, 4]) < math.pi / 2)
+    assert f"({n} rows, complete = false)" in result.stderr
+    if kind == "theta":
+        assert n > 3  # it ran for a while before it diverged
+
+
+# ---------------------------------------------------------------------------------------
+# 5. interruption (Ctrl-C during simulate: tests/test_cli.py sends SIGINT to a real run;
+# during the log write: test_a_failed_log_write_... above)
+
+SWEEP_ARGS = ["sweep", "case2_test1", "--param", "R", "--values", "0.05,0.5", "--seeds", "2",
+              "--workers", "2", "--set", "simulation.duration=5", "--set", "controller.N=8"]
+
+
+def test_ctrl_c_on_a_real_cli_sweep_keeps_finished_runs_and_the_same_command_resumes(tmp_path):
+    import psutil
+
+    from auvctl.log import read_log
+
+    out = tmp_path / "sweep"
+    env = {k: v for k, v in os.environ.items() if k != "COLUMNS"}
+    proc = subprocess.Popen([sys.executable, "-m", "auvctl", *SWEEP_ARGS, "-o", str(out)],
+                            cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=env, start_new_session=True)
+    seen: list[str] = []
+    try:
+        assert proc.stderr is not None
+        for line in proc.stderr:  # "  1/4 R=0.05_seed0: done" once the first run finished
+            seen.append(line)
+            if line.strip().startswith("1/4 "):
+                break
+        assert seen and seen[-1].strip().startswith("1/4 "), "".join(seen)
+        children = psutil.Process(proc.pid).children(recursive=True)
+        assert children  # the worker processes
+        os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in a terminal does
+        _, rest = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:  # the test failed: leave no processes behind
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    stderr = "".join(seen) + rest
+    assert proc.returncode == 130, stderr
+    assert "Traceback" not in stderr
+    assert "sweep interrupted" in stderr and "resumes" in stderr
+    _, alive = psutil.wait_procs(children, timeout=20)
+    assert [p for p in alive if p.status() != psutil.STATUS_ZOMBIE] == []  # workers stopped
+    kept = sorted((out / "runs").glob("*.h5"))
+    assert 1 <= len(kept) < 4
+    assert all(read_log(p).complete for p in kept)  # only finished runs, no partial ones
+    assert list((out / "runs").glob(".*.tmp")) == []
+    before = {p.name: p.read_bytes() for p in kept}
+
+    result = invoke(*SWEEP_ARGS, "-o", out)  # the identical command again
+    assert result.exit_code == 0, result.output
+    assert f"{len(kept)} run(s) reused" in result.stdout
+    logs = sorted((out / "runs").glob("*.h5"))
+    assert len(logs) == 4 and all(read_log(p).complete for p in logs)
+    for name, data in before.items():  # the finished runs were kept, not run again
+        assert (out / "runs" / name).read_bytes() == data
+
+
+# ---------------------------------------------------------------------------------------
+# 6. reproducibility
+
+#: datasets that hold wall-clock times, and root attributes that say when or how a log
+#: was made: all that may differ between two runs of the same scenario and seed
+TIMING = {"solver/governor/time", "solver/mpc/time", "solver/step_time"}
+
+REPRO = ["case2_test2", "--set", "simulation.duration=4", "--set", "workspace.x=0.5",
+         "--set", "controller.N=8", "--seed", "11"]  # waves on, governor active (the box)
+
+
+def _datasets(path: Path) -> dict[str, tuple[np.ndarray, dict]]:
+    out: dict[str, tuple[np.ndarray, dict]] = {}
+    with h5py.File(path) as f:
+        def visit(name, obj):
+            if isinstance(obj, h5py.Dataset):
+                attrs = {k: v for k, v in obj.attrs.items() if k not in ("DIMENSION_LIST",
+                                                                         "REFERENCE_LIST")}
+                out[name] = (obj[()], attrs)
+        f.visititems(visit)
+        out["/"] = (np.array(0), dict(f.attrs))
+    return out
+
+
+def _assert_same_run(a: Path, b: Path, skip_attrs: set[str]) -> None:
+    da, db = _datasets(a), _datasets(b)
+    assert set(da) == set(db)
+    assert len(da) > 20  # every dataset of SPEC §7, not a handful
+    for name in sorted(set(da) - TIMING - {"/"}):
+        np.testing.assert_array_equal(db[name][0], da[name][0], err_msg=name)
+        assert db[name][0].dtype == da[name][0].dtype, name
+        assert set(db[name][1]) == set(da[name][1]), name
+    ra, rb = da["/"][1], db["/"][1]
+    assert set(ra) == set(rb)
+    for key in sorted(set(ra) - skip_attrs - {"created"}):
+        np.testing.assert_array_equal(rb[key], ra[key], err_msg=key)
+
+
+def test_same_scenario_overrides_and_seed_give_identical_logs_and_from_reproduces(tmp_path):
+    first, second, rerun, other = (tmp_path / f"{n}.h5" for n in ("a", "b", "rerun", "other"))
+    assert invoke("simulate", *REPRO, "-o", first, "--quiet").exit_code == 0
+    # the second run in another interpreter, with another hash seed
+    env = {**os.environ, "PYTHONHASHSEED": "12345"}
+    proc = subprocess.run([sys.executable, "-m", "auvctl", "simulate", *REPRO, "-o",
+                           str(second), "--quiet"], cwd=tmp_path, capture_output=True,
+                          text=True, timeout=300, env=env)
+    assert proc.returncode == 0, proc.stderr
+    _assert_same_run(first, second, skip_attrs=set())
+    with h5py.File(first) as f:  # the comparison covered both QPs and the random waves
+        assert np.any(f["solver/governor/status"][()] == 0)
+        assert np.any(f["solver/mpc/status"][()] == 0)
+        assert np.ptp(f["disturbance/tau_wave"][()]) > 0
+
+    result = invoke("simulate", "--from", first, "-o", rerun, "--quiet")
+    assert result.exit_code == 0, result.output
+    # a re-run has its own provenance: the log it came from, no further overrides
+    _assert_same_run(first, rerun, skip_attrs={"source", "overrides"})
+    with h5py.File(rerun) as f:
+        assert f.attrs["source"] == str(first) and len(f.attrs["overrides"]) == 0
+
+    # and the comparison can fail: another seed gives other waves and another run
+    assert invoke("simulate", *REPRO[:-1], "12", "-o", other, "--quiet").exit_code == 0
+    with pytest.raises(AssertionError):
+        _assert_same_run(first, other, skip_attrs={"seed", "overrides", "scenario"})
