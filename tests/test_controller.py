@@ -163,8 +163,9 @@ def test_resolving_the_compiled_problem_matches_a_freshly_built_one(vehicle):
 def test_sparse_and_condensed_formulations_give_the_same_plans(vehicle):
     """Two formulations of the same QPs (stage-wise sparse and condensed) must agree."""
     Bnu = TS * vehicle.M_inv
-    sg = ReachableReferenceProblem(N, NU, Bnu, limits(), np.eye(6))
-    cg = CondensedGovernor(N, NU, Bnu, limits(), np.eye(6))
+    # the same plan regulariser in both (the formulations' defaults differ)
+    sg = ReachableReferenceProblem(N, NU, Bnu, limits(), np.eye(6), eps=1e-6)
+    cg = CondensedGovernor(N, NU, Bnu, limits(), np.eye(6), eps=1e-6)
     sm = VelocityMPCProblem(N, NU, Bnu, limits(), Q1, Q2, R)
     cm = CondensedMPC(N, NU, Bnu, limits(), Q1, Q2, R)
     rng = np.random.default_rng(11)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from auvctl.controller.base import Controller
-from auvctl.controller.solve import CvxpySolve
+from auvctl.controller.solve import CvxpySolve, DirectDAQP
 from auvctl.controller.velocity_form import ConstraintSet
 from auvctl.controller.velocity_mpc import MPCWeights, VelocityFormMPC
 from auvctl.reference import Reference
@@ -41,7 +41,10 @@ def weights(s: Scenario) -> MPCWeights:
 def build_controller(s: Scenario, vehicle: Vehicle, reference: Reference) -> Controller:
     """The controller a scenario asks for (``controller.type``)."""
     c = s.controller
-    solve = CvxpySolve(s.solver.name, s.solver.options)
+    if s.solver.interface == "direct":
+        solve = DirectDAQP(s.solver.options)
+    else:
+        solve = CvxpySolve(s.solver.name, s.solver.options)
     if c.type == "baseline":
         from auvctl.controller.baseline import BaselineMPC
 

@@ -40,17 +40,21 @@ class CondensedPrediction:
     N, Nu : int
     Bnu : (6, 6) array
         ``Ts M^-1``.
+    tau_scale : (6,) array
+        The decision variables are ``Delta tau / tau_scale`` (``tau_max``: order one), which
+        keeps the condensed matrices well conditioned.
     """
 
-    def __init__(self, N: int, Nu: int, Bnu: Array):
+    def __init__(self, N: int, Nu: int, Bnu: Array, tau_scale: Array):
         self.N, self.Nu = N, Nu
         self.Bnu = Bnu
+        self.tau_scale = np.asarray(tau_scale, dtype=float)
         j = np.arange(1, N + 1)[:, None]
         i = np.arange(Nu)[None, :]
         m = j - 1 - i  # power of A multiplying B for input i at stage j
         # index into a stack whose entry 0 is a zero block (input not yet applied)
         self._idx = np.where(m >= 0, m + 1, 0)
-        # tau(k+i|k) = tau(k-1) + T u
+        # tau(k+i|k) / tau_max = tau(k-1) / tau_max + T u
         self.T = np.kron(np.tril(np.ones((Nu, Nu))), np.eye(6))
 
     def update(self, model: LPVModel, x: Array, x_prev: Array) -> None:
@@ -62,7 +66,7 @@ class CondensedPrediction:
         N, Nu = self.N, self.Nu
         A = model.A
         B = np.zeros((12, 6))
-        B[6:] = model.Bnu
+        B[6:] = model.Bnu * self.tau_scale[None, :]
         S = np.empty((N + 1, 12, 6))
         S[0] = 0.0
         Am_dx = np.empty((N, 12))  # A^j Delta x(k), j = 1..N
@@ -102,6 +106,7 @@ class DenseQP:
     """
 
     def __init__(self, n: int, m_ineq: int, m_eq: int):
+        self.n, self.m_ineq, self.m_eq = n, m_ineq, m_eq
         self.u = cp.Variable(n, name="u")
         self.W = cp.Parameter((n, n), name="W")
         self.w = cp.Parameter(n, name="w")
@@ -113,7 +118,31 @@ class DenseQP:
             self.e = cp.Parameter(m_eq, name="e")
             cons.append(self.E @ self.u == self.e)
         self.problem = cp.Problem(cp.Minimize(cp.sum_squares(self.W @ self.u + self.w)), cons)
+        # the direct dense solvers (`auvctl.controller.solve.DirectDAQP`) find the data here
+        self.problem.dense_qp = self
         self.variables = [self.u]
+        self.data: dict[str, Array] = {}
+
+    def set(self, Hq: Array, g: Array, c: float, G: Array, h: Array,
+            E: Array | None = None, e: Array | None = None) -> None:
+        """Set the QP ``min u^T Hq u + 2 g^T u + c  s.t.  G u <= h, E u = e``.
+
+        CVXPY gets it as ``||W u + w||^2`` with ``W^T W = Hq`` (a quadratic form with a
+        parameter matrix is not DPP); the numpy data are kept for direct solvers and for
+        `value`.
+        """
+        W = _chol_upper(Hq)
+        w = np.linalg.solve(W.T, g)
+        self.W.value, self.w.value = W, w
+        self.G.value, self.h.value = G, h
+        if self.m_eq:
+            self.E.value, self.e.value = E, e
+        self.data = {"Hq": Hq, "g": g, "c": c, "G": G, "h": h, "E": E, "e": e}
+
+    def value(self, u: Array) -> float:
+        """The objective ``u^T Hq u + 2 g^T u + c`` at ``u``."""
+        d = self.data
+        return float(u @ d["Hq"] @ u + 2.0 * d["g"] @ u + d["c"])
 
 
 class _CondensedBase:
@@ -122,33 +151,37 @@ class _CondensedBase:
     def __init__(self, N: int, Nu: int, Bnu: Array, limits: ConstraintSet, n_extra_ineq: int,
                  n_eq: int):
         self.N, self.Nu, self.limits = N, Nu, limits
-        self.pred = CondensedPrediction(N, Nu, Bnu)
+        self.pred = CondensedPrediction(N, Nu, Bnu, limits.tau_max)
         n_ineq = 2 * 6 * Nu + 2 * 3 * N + 2 * N + n_extra_ineq
         self.qp = DenseQP(6 * Nu, n_ineq, n_eq)
         self.problem = self.qp.problem
-        self.tmax_t = np.tile(limits.tau_max, Nu)
+        self.tau_scale_t = np.tile(limits.tau_max, Nu)
         self.vmax_t = np.tile(limits.velocity_max, N)
 
     def _bounds(self, tau_prev: Array) -> tuple[list[Array], list[Array]]:
         """Input, velocity and pitch bounds as ``G u <= h`` rows."""
         p = self.pred
-        tp = np.tile(tau_prev, self.Nu)
+        tp = np.tile(tau_prev, self.Nu) / self.tau_scale_t
         Gv, fv = p.rows("x", slice(None), slice(6, 9))
         Gt, ft = p.rows("x", slice(None), slice(4, 5))
         th = self.limits.theta_max
         G = [p.T, -p.T, Gv, -Gv, Gt, -Gt]
-        h = [self.tmax_t - tp, self.tmax_t + tp, self.vmax_t - fv, self.vmax_t + fv,
+        h = [1.0 - tp, 1.0 + tp, self.vmax_t - fv, self.vmax_t + fv,
              th - ft, th + ft]
         return G, h
 
     def _terminal_velocity(self) -> tuple[Array, Array]:
-        """``Delta nu(k+N|k) = 0`` as ``E u = e``."""
-        G, f = self.pred.rows("dx", self.N - 1, slice(6, 12))
+        """``Delta nu(k+N|k) = 0`` as ``E u = e``, imposed as the equivalent
+        ``Delta nu(k+N_u|k) = 0`` (``Delta nu`` evolves by the invertible ``Ad`` beyond
+        ``N_u``; see `VelocityFormPrediction`), which is far better conditioned than the
+        product ``Ad^(N - N_u)``."""
+        G, f = self.pred.rows("dx", self.Nu - 1, slice(6, 12))
         return G, -f
 
     def plan(self) -> Array:
-        """The optimal ``Delta U`` as (Nu, 6)."""
-        return np.asarray(self.qp.u.value, dtype=float).reshape(self.Nu, 6)
+        """The optimal ``Delta U`` as (Nu, 6), N and N m."""
+        u = np.asarray(self.qp.u.value, dtype=float) * self.tau_scale_t
+        return u.reshape(self.Nu, 6)
 
     def predicted_dnu(self) -> Array:
         """Predicted ``Delta nu(k+j|k)``, ``j = 1..N``, (N, 6)."""
@@ -164,18 +197,21 @@ class _CondensedBase:
 class CondensedGovernor(_CondensedBase):
     """Eq. (20) in condensed form: ``r = y(k+N|k) = f_N + Gamma_N u`` is eliminated.
 
-    A tiny term ``eps ||u / tau_max||^2`` makes the plan unique (the objective alone fixes
-    only ``r``); the sparse form carries the same term, so both agree.
+    A small term ``eps ||Delta tau / tau_max||^2`` makes the plan unique (the objective alone
+    fixes only ``r``). It is larger than the sparse form's (1e-6 against 1e-8): the condensed
+    Hessian is this term plus a rank-6 matrix, and dense solvers need it better conditioned.
+    ``r`` agrees with the sparse form's to ~1e-8 m; the plans, used only as fallbacks,
+    within ~1 N.
     """
 
     def __init__(self, N: int, Nu: int, Bnu: Array, limits: ConstraintSet, P: Array,
-                 eps: float = 1e-8):
+                 eps: float = 1e-6):
         lo, hi = limits.box_lo, limits.box_hi
         self.box_rows = [(i, +1, hi[i]) for i in range(3) if np.isfinite(hi[i])]
         self.box_rows += [(i, -1, -lo[i]) for i in range(3) if np.isfinite(lo[i])]
         super().__init__(N, Nu, Bnu, limits, len(self.box_rows), 6)
         self.LP_T = np.linalg.cholesky(0.5 * (P + P.T)).T
-        self.reg = eps * np.diag(1.0 / np.tile(limits.tau_max, Nu) ** 2)
+        self.reg = eps * np.eye(6 * Nu)  # eps ||Delta tau / tau_max||^2
 
     def update(self, model: LPVModel, x: Array, x_prev: Array, tau_prev: Array,
                y_d: Array) -> None:
@@ -187,24 +223,20 @@ class CondensedGovernor(_CondensedBase):
         for i, sign, b in self.box_rows:
             G.append(sign * GN[i : i + 1])
             h.append(np.array([b - sign * fN[i]]))
-        # ||L^T (f_N + G_N u - y_d)||^2 + u^T reg u  as ||W u + w||^2
+        # ||L^T (f_N + G_N u - y_d)||^2 + eps ||u||^2
         M = self.LP_T @ GN
         c = self.LP_T @ (fN - y_d)
-        H = M.T @ M + self.reg
-        W = _chol_upper(H)
-        self.qp.W.value = W
-        self.qp.w.value = np.linalg.solve(W.T, M.T @ c)
-        self._const = float(c @ c - self.qp.w.value @ self.qp.w.value)
-        self.qp.G.value = np.vstack(G)
-        self.qp.h.value = np.concatenate(h)
-        self.qp.E.value, self.qp.e.value = self._terminal_velocity()
+        E, e = self._terminal_velocity()
+        self.qp.set(M.T @ M + self.reg, M.T @ c, float(c @ c), np.vstack(G),
+                    np.concatenate(h), E, e)
 
     def reference(self) -> Array:
         """``r(k) = y(k+N|k)`` of the solution."""
         return self._fN + self._GN @ self.qp.u.value
 
     def objective(self) -> float:
-        return float(self.problem.value) + self._const
+        """``||r - y^d||_P^2 + eps ||Delta tau / tau_max||^2`` of the solution."""
+        return self.qp.value(np.asarray(self.qp.u.value, dtype=float))
 
 
 class CondensedMPC(_CondensedBase):
@@ -213,8 +245,13 @@ class CondensedMPC(_CondensedBase):
     def __init__(self, N: int, Nu: int, Bnu: Array, limits: ConstraintSet, Q1: Array,
                  Q2: Array, R: Array):
         super().__init__(N, Nu, Bnu, limits, 0, 12)
-        self.Q1, self.Q2 = 0.5 * (Q1 + Q1.T), 0.5 * (Q2 + Q2.T)
-        self.Rbar = np.kron(np.eye(Nu), 0.5 * (R + R.T))
+        # costs divided by the largest weight (order-one numbers), multiplied back in
+        # `objective`; R acts on the increments scaled by tau_max
+        self.cost_scale = float(max(np.abs(Q1).max(), np.abs(Q2).max(), 1e-12))
+        self.Q1 = 0.5 * (Q1 + Q1.T) / self.cost_scale
+        self.Q2 = 0.5 * (Q2 + Q2.T) / self.cost_scale
+        Ds = np.diag(limits.tau_max)
+        self.Rbar = np.kron(np.eye(Nu), Ds @ (0.5 * (R + R.T)) @ Ds) / self.cost_scale
 
     def update(self, model: LPVModel, x: Array, x_prev: Array, tau_prev: Array, r: Array,
                use_Q2: bool) -> None:
@@ -224,22 +261,18 @@ class CondensedMPC(_CondensedBase):
         p.update(model, x, x_prev)
         N = self.N
         Gy, fy = p.rows("x", slice(0, N - 1), slice(0, 6))
-        ey = fy - np.tile(r, N - 1)
-        Qbar = np.kron(np.eye(N - 1), Q)
-        QG = Qbar @ Gy
-        H = Gy.T @ QG + self.Rbar
-        W = _chol_upper(H)
-        self.qp.W.value = W
-        self.qp.w.value = np.linalg.solve(W.T, QG.T @ ey)
-        self._const = float(ey @ Qbar @ ey - self.qp.w.value @ self.qp.w.value)
+        n = Gy.shape[1]
+        ey = (fy - np.tile(r, N - 1)).reshape(N - 1, 6)
+        # blkdiag(Q, ..., Q) applied stage by stage
+        QG = np.einsum("ab,jbn->jan", Q, Gy.reshape(N - 1, 6, n)).reshape(-1, n)
+        Qe = ey @ Q.T
         G, h = self._bounds(tau_prev)
-        self.qp.G.value = np.vstack(G)
-        self.qp.h.value = np.concatenate(h)
         GN, fN = p.rows("x", N - 1, slice(0, 6))
         Ev, ev = self._terminal_velocity()
-        self.qp.E.value = np.vstack((GN, Ev))
-        self.qp.e.value = np.concatenate((r - fN, ev))
+        self.qp.set(Gy.T @ QG + self.Rbar, QG.T @ ey.ravel(), float(np.sum(Qe * ey)),
+                    np.vstack(G), np.concatenate(h), np.vstack((GN, Ev)),
+                    np.concatenate((r - fN, ev)))
 
     def objective(self) -> float:
-        """The cost (21) of the solution (the constant dropped by condensing added back)."""
-        return float(self.problem.value) + self._const
+        """The cost (21) of the solution."""
+        return self.qp.value(np.asarray(self.qp.u.value, dtype=float)) * self.cost_scale

@@ -23,9 +23,16 @@ _STATUS = {
 
 #: Solver settings chosen for this controller (a scenario's ``[solver.options]`` override
 #: them). Clarabel: presolve off, so that CVXPY's warm path updates the data of the
-#: existing solver instead of setting up a new one every step.
+#: existing solver instead of setting up a new one every step; no iterative refinement
+#: and a longer step (0.999 of the way to the boundary): on these well-scaled QPs that
+#: takes 20 % off the step time with the same number of iterations and plans within
+#: 3e-6 of tau_max of a 1e-10-tolerance solve (bench replay of Case 1).
 DEFAULT_OPTIONS: dict[str, dict[str, Any]] = {
-    "CLARABEL": {"presolve_enable": False},
+    "CLARABEL": {
+        "presolve_enable": False,
+        "iterative_refinement_enable": False,
+        "max_step_fraction": 0.999,
+    },
 }
 
 
@@ -95,3 +102,58 @@ class CvxpySolve:
         objective = float(value) if value is not None and np.isfinite(value) else float("nan")
         return SolveRecord(status=status, time=elapsed, iterations=int(iters),
                            objective=objective)
+
+
+class DirectDAQP:
+    """Solve the condensed QPs (`auvctl.controller.condensed.DenseQP`) with DAQP directly,
+    without CVXPY's per-solve overhead: the fastest option, for users who need it.
+
+    Parameters
+    ----------
+    options : dict
+        DAQP settings (``primal_tol``, ``iter_limit``, ...).
+    """
+
+    solver = "DAQP"
+
+    def __init__(self, options: dict[str, Any] | None = None):
+        import daqp  # optional dependency: `pip install "auvctl[solvers]"`
+
+        self._daqp = daqp
+        self.options = dict(options or {})
+
+    def __call__(self, problem: cp.Problem, variables: list[cp.Variable]) -> SolveRecord:
+        t0 = time.perf_counter()
+        qp = getattr(problem, "dense_qp", None)
+        if qp is None:
+            raise TypeError("DirectDAQP solves the condensed formulation only")
+        d = qp.data
+        if d["E"] is not None:
+            A = np.vstack((d["G"], d["E"]))
+            upper = np.concatenate((d["h"], d["e"]))
+            lower = np.concatenate((np.full(len(d["h"]), -1e30), d["e"]))
+            sense = np.concatenate((np.zeros(len(d["h"]), dtype=np.int32),
+                                    np.full(len(d["e"]), 5, dtype=np.int32)))
+        else:
+            A, upper = d["G"], d["h"]
+            lower = np.full(len(upper), -1e30)
+            sense = np.zeros(len(upper), dtype=np.int32)
+        try:
+            u, _, exitflag, info = self._daqp.solve(
+                2.0 * d["Hq"], 2.0 * d["g"], np.ascontiguousarray(A), upper, lower, sense,
+                **self.options)
+        except Exception as exc:
+            rec = SolveRecord(status=SolveStatus.ERROR, time=time.perf_counter() - t0)
+            rec.message = str(exc)  # type: ignore[attr-defined]
+            return rec
+        elapsed = time.perf_counter() - t0
+        # DAQP's exit flags: 1 optimal, 2 soft optimal; <= 0 infeasible, limits, errors
+        if exitflag >= 1 and np.all(np.isfinite(u)):
+            qp.u.value = u
+            status = SolveStatus.OPTIMAL
+            objective = qp.value(u)
+        else:
+            status = SolveStatus.INFEASIBLE if exitflag == -1 else SolveStatus.ERROR
+            objective = float("nan")
+        iters = int(info.get("iterations", -1)) if isinstance(info, dict) else -1
+        return SolveRecord(status=status, time=elapsed, iterations=iters, objective=objective)

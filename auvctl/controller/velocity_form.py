@@ -68,6 +68,16 @@ class VelocityFormPrediction:
     then plain quadratic forms of the variables, and the QP never sees absolute positions
     of hundreds of metres, which would swamp the solver's tolerances.
 
+    **The steps beyond ``N_u``.** With ``Delta tau = 0`` beyond ``N_u``,
+    ``Delta nu(k+N|k) = Ad^(N-N_u) Delta nu(k+N_u|k)``, and the velocity block ``Ad`` of
+    ``A`` is invertible (it is ``I - Ts M^-1 (C + D)``), so the terminal constraint
+    ``Delta nu(k+N|k) = 0`` holds exactly when ``Delta nu(k+N_u|k) = 0``. From step ``N_u``
+    on, the predicted velocity is then constant and the output moves on a straight line,
+    ``y(k+j|k) = y(k+N_u|k) + (j - N_u) Delta eta(k+N_u|k)``. The problem carries the
+    first ``N_u`` steps as variables and the rest as that line (`line_step`), which is the
+    same problem at less than half the size for ``N_u = 8``, ``N = 20``; `tail_outputs`
+    gives the outputs of the line for the costs and bounds. (`update` checks ``Ad``.)
+
     Parameters
     ----------
     N, Nu : int
@@ -79,20 +89,22 @@ class VelocityFormPrediction:
 
     def __init__(self, N: int, Nu: int, Bnu: Array, limits: ConstraintSet):
         self.N, self.Nu = N, Nu
-        # Decision variables. The two that carry the quadratic costs are flat vectors, so
-        # that CVXPY puts the costs straight into the QP's P matrix (a quadratic form of a
-        # reshaped variable would cost one auxiliary variable per entry); the reshaped
-        # views, one row per prediction step, are used everywhere else.
-        # The input increments are scaled by tau_max (dimensionless, of order one), which
-        # keeps the QP's numbers within a few decades of each other (B = Ts M^-1 alone is
-        # ~2.5e-4): interior-point solvers then converge in fewer, accurate iterations.
+        n = Nu  # steps carried as variables
         self.tau_scale = np.asarray(limits.tau_max, dtype=float)
+        # Decision variables. The ones that carry quadratic costs are flat vectors, so that
+        # CVXPY puts the costs straight into the QP's P matrix (a quadratic form of a
+        # reshaped variable would cost one auxiliary variable per entry); the reshaped
+        # views, one row per prediction step, are used everywhere else. The input
+        # increments are scaled by tau_max (order one), which keeps the QP's numbers
+        # within a few decades of each other (B = Ts M^-1 alone is ~2.5e-4).
         self.dtau_vec = cp.Variable(6 * Nu, name="dtau_scaled")  # Delta tau / tau_max
-        self.e_vec = cp.Variable(6 * N, name="e")  # y(k+j|k) - eta_ref, j = 1..N
+        self.e_vec = cp.Variable(6 * n, name="e")  # y(k+j|k) - eta_ref, j = 1..Nu
         self.dtau = cp.reshape(self.dtau_vec, (Nu, 6), order="C")
-        self.e = cp.reshape(self.e_vec, (N, 6), order="C")
-        self.dnu = cp.Variable((N, 6), name="dnu")  # Delta nu(k+j|k), j = 1..N
-        self.uvw = cp.Variable((N, 3), name="uvw")  # [u, v, w](k+j|k), j = 1..N
+        self.e = cp.reshape(self.e_vec, (n, 6), order="C")
+        self.dnu = cp.Variable((n, 6), name="dnu")  # Delta nu(k+j|k), j = 1..Nu
+        self.uvw = cp.Variable((n, 3), name="uvw")  # [u, v, w](k+j|k), j = 1..Nu
+        # Delta eta on the line beyond Nu (zero-length when Nu = N)
+        self.line_step = cp.Variable(6, name="line_step")
         # per-step data; the transposes let the stage recursion be one matrix product
         self.TsJ1_T = cp.Parameter((3, 3), name="TsJ1_T")
         self.TsJ2_T = cp.Parameter((3, 3), name="TsJ2_T")
@@ -106,40 +118,53 @@ class VelocityFormPrediction:
         dtau, dnu, e = self.dtau, self.dnu, self.e
         BT = (Bnu * self.tau_scale[None, :]).T  # (B diag(tau_max))^T acts on scaled rows
         # Delta eta(k+j|k) = y(k+j|k) - y(k+j-1|k): the outputs are running sums
-        deta = cp.vstack([e[0] - self.e_k, e[1:] - e[:-1]]) if N > 1 else (
+        deta = cp.vstack([e[0] - self.e_k, e[1:] - e[:-1]]) if n > 1 else (
             cp.reshape(e[0] - self.e_k, (1, 6), order="C"))
         c = []
         # Delta x(k+1|k) = A Delta x(k) + B Delta tau(k|k)
         c.append(deta[0] == self.dx1_free[:6])
         c.append(dnu[0] == self.dx1_free[6:] + dtau[0] @ BT)
-        if N > 1:
+        if n > 1:
             # Delta eta_j = Delta eta_{j-1} + Ts J Delta nu_{j-1}
             c.append(deta[1:, 0:3] == deta[:-1, 0:3] + dnu[:-1, 0:3] @ self.TsJ1_T)
             c.append(deta[1:, 3:6] == deta[:-1, 3:6] + dnu[:-1, 3:6] @ self.TsJ2_T)
-            # Delta nu_j = Ad Delta nu_{j-1} + B Delta tau_{j-1}, Delta tau = 0 beyond Nu
-            n_in = min(Nu, N) - 1
-            if n_in > 0:
-                c.append(dnu[1 : n_in + 1] == dnu[:n_in] @ self.Ad_T + dtau[1:] @ BT)
-            if n_in + 1 < N:
-                c.append(dnu[n_in + 1 :] == dnu[n_in:-1] @ self.Ad_T)
+            # Delta nu_j = Ad Delta nu_{j-1} + B Delta tau_{j-1}
+            c.append(dnu[1:] == dnu[:-1] @ self.Ad_T + dtau[1:] @ BT)
         # linear velocities as running sums of Delta nu, for their bounds
         c.append(self.uvw[0] == self.uvw_k + dnu[0, :3])
-        if N > 1:
+        if n > 1:
             c.append(self.uvw[1:] == self.uvw[:-1] + dnu[1:, :3])
+        # the terminal constraint Delta nu(k+N|k) = 0, as Delta nu(k+Nu|k) = 0 (see above);
+        # beyond Nu the output moves by Delta eta(k+Nu|k) per step
+        c.append(dnu[n - 1] == 0)
+        c.append(self.line_step == deta[n - 1])
         # inputs tau(k+i|k) = tau(k-1) + sum_{l<=i} Delta tau(k+l|k) within |tau| <= tau_max,
         # divided by tau_max; the running sum is a constant lower-triangular matrix
         T = np.kron(np.tril(np.ones((Nu, Nu))), np.eye(6))
         tau_prev = cp.hstack([self.tau_prev] * Nu) if Nu > 1 else self.tau_prev
         c += [T @ self.dtau_vec <= 1.0 - tau_prev, -(T @ self.dtau_vec) <= 1.0 + tau_prev]
-        # states: |u|, |v|, |w| and |theta| bounds on x(k+j|k), j = 1..N
+        # states: |u|, |v|, |w| and |theta| bounds on x(k+j|k), j = 1..N. Beyond Nu the
+        # velocities equal those at Nu and theta is linear in j, so its bound at N covers
+        # the line.
         vmax = limits.velocity_max[None, :]
         c += [self.uvw <= vmax, self.uvw >= -vmax]
         theta = e[:, 4] + self.theta_ref
         c += [theta <= limits.theta_max, theta >= -limits.theta_max]
-        # terminal constraint Delta nu(k+N|k) = 0; y(k+N|k) = r is added by each problem
-        c.append(dnu[N - 1] == 0)
+        if N > n:
+            theta_N = self.e_N[4] + self.theta_ref
+            c += [theta_N <= limits.theta_max, theta_N >= -limits.theta_max]
         self.constraints = c
-        self.e_N = e[N - 1]  # y(k+N|k) - eta_ref
+
+    @property
+    def e_N(self) -> cp.Expression:
+        """``y(k+N|k) - eta_ref``."""
+        return self.e[self.Nu - 1] + (self.N - self.Nu) * self.line_step
+
+    def tail_weight(self) -> float:
+        """``sum_{j=Nu+1}^{N-1} (N - j)^2``: the stages on the line enter the MPC cost as
+        this multiple of ``||Delta eta(k+Nu|k)||_Q^2`` once ``y(k+N|k) = r`` holds."""
+        m = np.arange(1, self.N - self.Nu)
+        return float(np.sum(m.astype(float) ** 2))
 
     def update(self, model: LPVModel, x: Array, x_prev: Array, tau_prev: Array,
                eta_ref: Array) -> None:
@@ -176,8 +201,10 @@ class VelocityFormPrediction:
         return scaled * self.tau_scale[None, :]
 
     def predicted_dnu(self) -> Array:
-        """Predicted ``Delta nu(k+j|k)``, ``j = 1..N``, (N, 6)."""
-        return np.asarray(self.dnu.value, dtype=float)
+        """Predicted ``Delta nu(k+j|k)``, ``j = 1..N``, (N, 6): zero beyond ``Nu``."""
+        out = np.zeros((self.N, 6))
+        out[: self.Nu] = self.dnu.value
+        return out
 
 
 def _sqrt_weight(W: Array) -> Array:
@@ -236,6 +263,10 @@ class ReachableReferenceProblem:
         """``r(k)`` of the solution."""
         return self._y_d + np.asarray(self.d.value, dtype=float)
 
+    def objective(self) -> float:
+        """``||r - y^d||_P^2`` (plus the tiny plan regulariser) of the solution."""
+        return float(self.problem.value)
+
     def plan(self) -> Array:
         return self.prediction.plan()
 
@@ -274,16 +305,22 @@ class VelocityMPCProblem:
         # (a1, a2) = (1, 0) or (0, 1) as parameters, which keeps the problem DPP.
         self.a1 = cp.Parameter(nonneg=True, name="a1")
         self.a2 = cp.Parameter(nonneg=True, name="a2")
-        stages = np.diag(np.r_[np.ones(N - 1), 0.0])  # j = N is fixed by y(k+N|k) = r
+        # stages j = 1..Nu are variables (j = N, fixed by y(k+N|k) = r, carries no cost);
+        # the stages on the line beyond Nu add tail_weight * ||Delta eta(k+Nu|k)||_Q^2
+        stages = np.diag([0.0 if j == N else 1.0 for j in range(1, Nu + 1)])
+        tail = pred.tail_weight()
         # The cost is divided by `cost_scale` (the largest weight) so the solver sees numbers
         # of order one; `objective` multiplies it back.
         self.cost_scale = float(max(np.abs(Q1).max(), np.abs(Q2).max(), 1e-12))
-        Qbar1 = np.kron(stages, 0.5 * (Q1 + Q1.T)) / self.cost_scale
-        Qbar2 = np.kron(stages, 0.5 * (Q2 + Q2.T)) / self.cost_scale
+        Qs1 = 0.5 * (Q1 + Q1.T) / self.cost_scale
+        Qs2 = 0.5 * (Q2 + Q2.T) / self.cost_scale
         Ds = np.diag(pred.tau_scale)
         Rbar = np.kron(np.eye(Nu), Ds @ (0.5 * (R + R.T)) @ Ds) / self.cost_scale
-        e = pred.e_vec
-        tracking = self.a1 * cp.quad_form(e, Qbar1) + self.a2 * cp.quad_form(e, Qbar2)
+        e, line = pred.e_vec, pred.line_step
+        tracking = sum(
+            a * (cp.quad_form(e, np.kron(stages, Qs)) + tail * cp.quad_form(line, Qs))
+            for a, Qs in ((self.a1, Qs1), (self.a2, Qs2))
+        )
         effort = cp.quad_form(pred.dtau_vec, Rbar)
         cons = [*pred.constraints, pred.e_N == 0]  # terminal constraint y(k+N|k) = r(k)
         self.problem = cp.Problem(cp.Minimize(tracking + effort), cons)

@@ -165,6 +165,7 @@ class VelocityFormMPC:
         g = self.governor
         rec = self.solve(g.problem, g.variables)
         if rec.status in USABLE:
+            rec.objective = g.objective()
             return g.reference(), rec, g.plan()
         rec.fallback = Fallback.PREVIOUS_REFERENCE
         r = self.r_prev if self.r_prev is not None else x[:6].copy()
