@@ -343,6 +343,9 @@ class SolverSettings(StrictModel):
     formulation: Literal["sparse", "condensed"] = "sparse"
     """``sparse``: the stage-wise CVXPY problems that read like the paper; ``condensed``:
     the same QPs with the prediction eliminated (small dense QPs for active-set solvers)."""
+    interface: Literal["cvxpy", "direct"] = "cvxpy"
+    """``cvxpy``: every QP through CVXPY's compiled problem. ``direct``: the condensed QPs
+    handed to DAQP without CVXPY (needs ``formulation = "condensed"``, ``name = "DAQP"``)."""
     skip_governor: bool = True
     """Skip the governor's QP when ``y^d(k)`` is reachable (exact; see VelocityFormMPC)."""
     governor_margin: Annotated[float, Field(ge=0, lt=0.5)] = 0.01
@@ -366,6 +369,14 @@ class SolverSettings(StrictModel):
             if why is not None:
                 raise KeyedValueError("options", f"{self.name} does not solve a trivial QP "
                                                  f"with these options: {why}")
+        return self
+
+    @model_validator(mode="after")
+    def _direct_interface(self) -> SolverSettings:
+        if self.interface == "direct" and (self.formulation != "condensed"
+                                           or self.name != "DAQP"):
+            raise KeyedValueError("interface", 'interface = "direct" needs formulation = '
+                                  '"condensed" and name = "DAQP"')
         return self
 
 
