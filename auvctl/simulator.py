@@ -198,7 +198,8 @@ def simulate(
 
     The result has ``steps + 1`` rows, ``t_k = k Ts`` for ``k = 0..steps``; the input of
     the last row is computed but not applied. The run stops early, cleanly, when the state
-    becomes non-finite or ``|theta|`` reaches pi/2, or on KeyboardInterrupt; then
+    becomes non-finite or ``|theta|`` reaches pi/2, when the controller fails numerically
+    (raises ValueError or ArithmeticError) on a state, or on KeyboardInterrupt; then
     ``complete`` is False and ``stop_reason`` says why.
 
     Parameters
@@ -235,7 +236,18 @@ def simulate(
             res.tau_wave[k] = plant.waves.force()
             res.current_body[k] = current_body(x[:6], vc) if vc is not None else 0.0
             t0 = _time.perf_counter()
-            out = controller.step(k, t, x, x_prev, tau_prev)
+            try:
+                out = controller.step(k, t, x, x_prev, tau_prev)
+            except (ValueError, ArithmeticError) as exc:
+                # a numerical failure on this state (e.g. a factorisation of the model of a
+                # diverging plant, LinAlgError is a ValueError) ends the run as a diverged
+                # plant does: cleanly, keeping the rows so far; a programming error
+                # (TypeError, AttributeError...) still raises
+                res.complete = False
+                res.stop_reason = (f"controller failed at t = {t:.3f} s "
+                                   f"({type(exc).__name__}: {exc})")
+                res.truncate(k)  # row k has a state but no input
+                return res
             dt = _time.perf_counter() - t0
             res.step_time[k] = dt
             _record(res, k, out)
