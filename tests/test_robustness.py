@@ -880,3 +880,82 @@ def test_same_scenario_overrides_and_seed_give_identical_logs_and_from_reproduce
     assert invoke("simulate", *REPRO[:-1], "12", "-o", other, "--quiet").exit_code == 0
     with pytest.raises(AssertionError):
         _assert_same_run(first, other, skip_attrs={"seed", "overrides", "scenario"})
+
+
+class FailsAt:
+    """A stand-in controller that raises ``exc`` at step ``at`` and holds zero before."""
+
+    qp_names = ("mpc",)
+    horizon = 2
+
+    def __init__(self, at: int, exc: BaseException):
+        self.at, self.exc = at, exc
+
+    def step(self, k, t, x, x_prev, tau_prev):
+        from auvctl.controller.base import ControlStep
+
+        if k == self.at:
+            raise self.exc
+        return ControlStep(tau=np.zeros(6), desired=np.zeros(6), reachable=np.zeros(6))
+
+
+@pytest.mark.parametrize("exc", [np.linalg.LinAlgError("Matrix is not positive definite"),
+                                 ValueError("math domain error"),
+                                 ZeroDivisionError("float division by zero")],
+                         ids=["LinAlgError", "ValueError", "ZeroDivisionError"])
+def test_a_controller_that_fails_numerically_stops_the_run_cleanly(exc, tmp_path, monkeypatch):
+    monkeypatch.setattr(auvctl.run, "build_controller", lambda s, v, r: FailsAt(3, exc))
+    path = tmp_path / "failed.h5"
+    result = invoke("simulate", "case2_test1", "--set", "simulation.duration=1", "-o", path)
+    assert_user_error(result, "stopped early", "controller failed at t = 0.300 s",
+                      type(exc).__name__, str(exc), code=1)
+    with h5py.File(path) as f:  # rows 0..2; row 3 had a state but no input
+        assert f["time"].shape == (3,) and not bool(f.attrs["complete"])
+        assert f.attrs["stop_reason"].startswith("controller failed at t = 0.300 s")
+
+
+def test_a_programming_error_in_the_controller_is_not_hidden():
+    from auvctl.run import run_scenario
+
+    loaded = load_scenario("case2_test1", ["simulation.duration=1"])
+    with pytest.raises(TypeError, match="a bug"):
+        run_scenario(loaded, controller=FailsAt(2, TypeError("a bug")))
+
+
+#: found by tests/test_properties.py: RK4 at h = 0.49 s diverges (w ~ -54 m/s, q ~ 75
+#: rad/s at step 4); the condensed governor's Hessian, ~1e26 there, is numerically
+#: indefinite, and its Cholesky factorisation raises where the sparse form copes
+DIVERGING_CONDENSED = {
+    "name": "diverging", "simulation": {"Ts": 0.486968, "duration": 1.947872, "substeps": 1},
+    "reference": {"type": "spiral", "radius": 1.0, "omega": 0.0, "climb_rate": 0.0,
+                  "t_end": 1.0},
+    "controller": {"N": 6, "Nu": 1, "Q1": 1.0, "Q2": 1.0, "R": 1.0, "P": 1.0},
+    "limits": {"tau_max": [100.0, 100.0, 31.6228, 100.0, 1000.0, 100.0],
+               "velocity_max": [1.0, 1.0, 1.0], "theta_max": 1.0},
+    "disturbance": {"current": {"enabled": False}, "waves": {"enabled": False}},
+    "solver": {"formulation": "condensed", "skip_governor": False},
+}
+
+
+def test_the_condensed_failure_on_a_diverging_state_is_a_clean_stop_through_the_cli(tmp_path):
+    scenario = write_toml(tmp_path / "diverging.toml", DIVERGING_CONDENSED)
+    path = tmp_path / "diverging.h5"
+    result = invoke("simulate", scenario, "-o", path, "--quiet")
+    if result.exit_code == 0:  # the condensed form copes now (see the xfail below)
+        with h5py.File(path) as f:
+            assert bool(f.attrs["complete"]) and f["time"].shape == (5,)
+        return
+    assert_user_error(result, "controller failed", "LinAlgError", code=1)
+    with h5py.File(path) as f:
+        assert not bool(f.attrs["complete"]) and f["time"].shape == (4,)
+
+
+@pytest.mark.xfail(strict=True, reason="condensed governor: Cholesky of a numerically "
+                   "indefinite Hessian on a diverging state raises (reported to the lead)")
+def test_condensed_copes_with_a_diverging_state_as_the_sparse_form_does():
+    from auvctl.run import run_scenario
+
+    sparse = set_key(DIVERGING_CONDENSED, "solver.formulation", "sparse")
+    for data in (sparse, DIVERGING_CONDENSED):
+        res = run_scenario(scenario_from_text(tomli_w.dumps(data)))
+        assert res.complete, (data["solver"]["formulation"], res.stop_reason)
