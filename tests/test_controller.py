@@ -327,9 +327,15 @@ def test_the_governor_is_not_skipped_for_a_target_outside_the_workspace(vehicle)
                            MPCWeights(Q1, Q2, R, np.eye(6)), limits(box=1), skip_governor=True)
     x = np.r_[15.9, 24.9, 0.0, 0.0, 0.0, 0.0, np.zeros(6)]
     tau = np.zeros(6)
+    reference = VelocityFormMPC(vehicle, Reference(line, TS), TS, N, NU,
+                                MPCWeights(Q1, Q2, R, np.eye(6)), limits(box=1),
+                                skip_governor=False)
     skipped = 0
     for k in range(15):
         out = ctrl.step(k, k * TS, x, x, tau)
+        full = reference.step(k, k * TS, x, x, tau)
         skipped += out.solves["governor"].status == SolveStatus.SKIPPED
         assert out.reachable[0] <= 16.0 + 1e-6 and out.reachable[1] <= 25.0 + 1e-6
-    assert skipped > 0  # the skip was in use while y^d was inside the box
+        # the skip (y^d inside the box, or its projection on the box) is exact
+        np.testing.assert_allclose(out.reachable, full.reachable, atol=1e-5)
+    assert skipped > 0

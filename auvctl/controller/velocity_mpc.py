@@ -114,9 +114,10 @@ class VelocityFormMPC:
         The stage-wise CVXPY problems (`auvctl.controller.velocity_form`) or the same
         problems condensed (`auvctl.controller.condensed`).
     skip_governor : bool
-        When the last ``y^d`` was reachable, first solve (22) with ``r = y^d(k)``: if that
-        is feasible, ``y^d(k)`` is reachable and is exactly the answer of (20), so the
-        governor's QP is skipped. Otherwise (20) is solved as usual.
+        When the last target was reachable, first solve (22) with ``r`` = the minimiser of
+        (20) without its reachability constraint (`unconstrained_reference`: ``y^d(k)``,
+        or its projection on the workspace box): if that is feasible, it is exactly the
+        answer of (20), and the governor's QP is skipped. Otherwise (20) is solved.
     """
 
     qp_names = ("governor", "mpc")
@@ -156,9 +157,20 @@ class VelocityFormMPC:
         self.skip_governor = skip_governor
         self._last_reachable = False
 
-    def _in_workspace(self, y_d: Array) -> bool:
+    def unconstrained_reference(self, y_d: Array) -> Array | None:
+        """The minimiser of (20) without the reachability constraint, or None if it has no
+        closed form: ``y^d(k)`` itself, or with a workspace and a diagonal ``P``, ``y^d(k)``
+        with its position clipped to the box. When it is reachable it is the answer of (20).
+        """
         lim = self.limits
-        return bool(np.all(y_d[:3] >= lim.box_lo) and np.all(y_d[:3] <= lim.box_hi))
+        if np.all(y_d[:3] >= lim.box_lo) and np.all(y_d[:3] <= lim.box_hi):
+            return y_d
+        P = self.weights.P
+        if not np.array_equal(P, np.diag(np.diag(P))):
+            return None
+        out = y_d.copy()
+        out[:3] = np.clip(y_d[:3], lim.box_lo, lim.box_hi)
+        return out
 
     def reachable_reference(self, y_d: Array, x: Array) -> tuple[Array, SolveRecord, Array | None]:
         """Solve (20) (data already written); fall back to ``r(k-1)``, then ``y(k)``."""
@@ -179,13 +191,14 @@ class VelocityFormMPC:
         m = self.mpc
         rec_m = None
         governor_plan = None
-        if self.skip_governor and self._last_reachable and self._in_workspace(y_d):
-            # (22) with r = y^d: feasible exactly when y^d(k) is reachable, and then
-            # (y^d(k) being inside the workspace box) it is the minimiser of (20)
-            m.update(model, x, x_prev, tau_prev, y_d, use_Q2)
+        target = self.unconstrained_reference(y_d) if self.skip_governor else None
+        if target is not None and self._last_reachable:
+            # (22) with r = target: feasible exactly when the target is reachable, and then
+            # it is the minimiser of (20)
+            m.update(model, x, x_prev, tau_prev, target, use_Q2)
             rec_m = self.solve(m.problem, m.variables)
             if rec_m.status in USABLE:
-                r, rec_g = y_d, SolveRecord(status=SolveStatus.SKIPPED)
+                r, rec_g = target, SolveRecord(status=SolveStatus.SKIPPED)
             else:
                 rec_m = None
         if rec_m is None:
@@ -195,7 +208,8 @@ class VelocityFormMPC:
             rec_m = self.solve(m.problem, m.variables)
         # a heuristic for the order of the solves only (exactness comes from the MPC test
         # above), so a loose tolerance that absorbs solver accuracy is right here
-        self._last_reachable = bool(np.allclose(r, y_d, rtol=0.0, atol=1e-4))
+        self._last_reachable = target is not None and bool(
+            np.allclose(r, target, rtol=0.0, atol=1e-4))
         self.r_prev = r
         degraded = False
         dnu = None
