@@ -94,3 +94,17 @@ def test_case2_test2_settles_at_the_nearest_reachable_point_of_the_workspace(see
     assert res.eta[:, 1].max() <= 25.1
     r = res.reachable
     assert np.all(np.abs(r[:, 0]) <= 16.0 + 1e-6) and np.all(np.abs(r[:, 1]) <= 25.0 + 1e-6)
+
+
+FAST = ("solver.formulation=condensed", "solver.name=DAQP", "solver.interface=direct")
+
+
+def test_case1_fastest_solver_option_meets_the_same_figures():
+    """The condensed QPs solved by DAQP directly: same acceptance figures as the default."""
+    res = run("case1_spiral", 0, *FAST)
+    assert res.complete, res.stop_reason
+    assert fallback_steps(res) <= 0.01 * res.n
+    err = docking_error(res)
+    assert np.all(err[:3] <= 0.01) and np.all(err[3:] <= 0.005), err
+    assert np.all(np.abs(res.tau) <= TAU_MAX)
+    assert np.all(np.abs(res.nu[:, :3]).max(axis=0) <= 1.1 * V_MAX)
