@@ -115,28 +115,25 @@ def rigid_body_mass(rb: RigidBody) -> Array:
     return M
 
 
+def _appendix_a_layout(diagonal: tuple[float, ...], Y_r: float, Z_q: float, M_w: float,
+                       N_v: float) -> Array:
+    """The sparsity both ``M_A`` and ``D_coef`` have in Appendix A: the six diagonal terms
+    and the sway-yaw and heave-pitch couplings (row Y / column r, row Z / column q, ...)."""
+    A = np.diag(np.asarray(diagonal, dtype=float))
+    A[1, 5], A[2, 4], A[4, 2], A[5, 1] = Y_r, Z_q, M_w, N_v
+    return A
+
+
 def added_mass(am: AddedMass) -> Array:
     """``M_A = -[[X_udot ...]]`` laid out as in Appendix A (positive diagonal)."""
-    A = np.zeros((6, 6))
-    A[0, 0] = am.X_udot
-    A[1, 1], A[1, 5] = am.Y_vdot, am.Y_rdot
-    A[2, 2], A[2, 4] = am.Z_wdot, am.Z_qdot
-    A[3, 3] = am.K_pdot
-    A[4, 2], A[4, 4] = am.M_wdot, am.M_qdot
-    A[5, 1], A[5, 5] = am.N_vdot, am.N_rdot
-    return -A
+    diagonal = (am.X_udot, am.Y_vdot, am.Z_wdot, am.K_pdot, am.M_qdot, am.N_rdot)
+    return -_appendix_a_layout(diagonal, am.Y_rdot, am.Z_qdot, am.M_wdot, am.N_vdot)
 
 
 def damping_coefficients(d: Damping) -> Array:
     """``D_coef`` of Appendix A, so that ``D(nu) nu = -D_coef (|nu| * nu)``."""
-    D = np.zeros((6, 6))
-    D[0, 0] = d.X_uu
-    D[1, 1], D[1, 5] = d.Y_vv, d.Y_rr
-    D[2, 2], D[2, 4] = d.Z_ww, d.Z_qq
-    D[3, 3] = d.K_pp
-    D[4, 2], D[4, 4] = d.M_ww, d.M_qq
-    D[5, 1], D[5, 5] = d.N_vv, d.N_rr
-    return D
+    diagonal = (d.X_uu, d.Y_vv, d.Z_ww, d.K_pp, d.M_qq, d.N_rr)
+    return _appendix_a_layout(diagonal, d.Y_rr, d.Z_qq, d.M_ww, d.N_vv)
 
 
 def mass_matrix(spec: VehicleFile) -> Array:
