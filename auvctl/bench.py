@@ -12,9 +12,10 @@ median, p90, p99 and max of the step time and of its parts (the LPV model and pa
 update, i.e. the step minus its QP solve calls; the governor (20); the MPC (22)), solver
 iterations, how often the governor was skipped, fallbacks; the one-time build time of the
 problems and the first step (CVXPY compiles each problem on its first solve). Several
-solvers and formulations are compared with the Clarabel default path (largest
-``|tau(k)|`` difference). Optionally a full ``auvctl simulate`` of the scenario runs in a
-subprocess for its wall time, real-time factor, peak memory and log size.
+solvers, formulations and interfaces (``solver.interface``) are compared with the Clarabel
+default path (largest ``|tau(k)|`` difference). Optionally a full ``auvctl simulate`` of
+the scenario runs in a subprocess for its wall time, real-time factor, peak memory and log
+size.
 
 Step 0 carries the compile time, so it is reported on its own (``first_step_ms``) and left
 out of the step statistics. Times are in ms, sizes in MB (1e6 bytes).
@@ -44,16 +45,24 @@ import numpy as np
 from auvctl import __version__
 from auvctl.controller import build_controller
 from auvctl.controller.base import Controller, SolveRecord, SolveStatus
-from auvctl.controller.solve import installed_qp_solvers
 from auvctl.errors import InputError, Problem
 from auvctl.kinematics import Array
-from auvctl.scenario import LoadedScenario, Scenario, load_scenario, scenario_from_dict
+from auvctl.scenario import (
+    LoadedScenario,
+    Scenario,
+    load_scenario,
+    qp_solvers,
+    scenario_from_dict,
+)
 
 #: version of the JSON report's layout
 REPORT_VERSION = 1
 #: the path every other option is compared with (issue 5: "the Clarabel default path")
 REFERENCE_SOLVER, REFERENCE_FORMULATION = "CLARABEL", "sparse"
 FORMULATIONS = ("sparse", "condensed")
+INTERFACES = ("cvxpy", "direct")
+#: (solver, formulation) pairs that have a direct interface
+DIRECT = {("DAQP", "condensed")}
 #: relative |tau| agreement asked of a faster solver option (issue 5)
 AGREEMENT_TOLERANCE = 1e-3
 DEFAULT_SCENARIO = "case1_spiral"
@@ -69,36 +78,34 @@ Progress = Callable[[str, int, int], None]
 
 @dataclass(frozen=True)
 class Variant:
-    """One configuration under test: a CVXPY solver and a formulation of the two QPs."""
+    """One configuration under test: a solver, a formulation of the two QPs and the
+    interface to the solver (``solver.interface``: through CVXPY, or ``direct``)."""
 
     solver: str
     formulation: str
+    interface: str = "cvxpy"
 
     @property
     def label(self) -> str:
-        return f"{self.solver}/{self.formulation}"
+        tail = "" if self.interface == "cvxpy" else f"/{self.interface}"
+        return f"{self.solver}/{self.formulation}{tail}"
 
     @property
     def is_reference(self) -> bool:
-        return (self.solver, self.formulation) == (REFERENCE_SOLVER, REFERENCE_FORMULATION)
+        return (self.solver, self.formulation, self.interface) == (
+            REFERENCE_SOLVER, REFERENCE_FORMULATION, "cvxpy")
+
+    @property
+    def is_valid(self) -> bool:
+        """The direct interface exists for DAQP on the condensed QPs only (SPEC of
+        ``solver.interface``)."""
+        return self.interface == "cvxpy" or (self.solver, self.formulation) in DIRECT
 
 
 def available_qp_solvers() -> list[str]:
-    """Installed CVXPY solvers that take a QP.
-
-    `auvctl.controller.solve.installed_qp_solvers` lists CVXPY's QP solvers; CVXPY files
-    Clarabel (and SCS) under its conic solvers, which also accept a quadratic objective,
-    so those are added.
-    """
-    import cvxpy as cp
-    from cvxpy.reductions.solvers.defines import SOLVER_MAP_CONIC
-
-    names = list(installed_qp_solvers())
-    for name in cp.installed_solvers():
-        conic = SOLVER_MAP_CONIC.get(name)
-        if name not in names and conic is not None and conic.supports_quad_obj():
-            names.append(name)
-    return names
+    """Installed solvers that can solve the controller's QPs (`auvctl.scenario.qp_solvers`:
+    CVXPY's QP solvers and its conic solvers that take a QP, such as Clarabel)."""
+    return list(qp_solvers())
 
 
 def _known_solvers() -> set[str]:
@@ -153,7 +160,7 @@ def resolve_solvers(names: Sequence[str]) -> tuple[list[str], list[dict[str, str
 
 
 def variant_scenario(s: Scenario, v: Variant) -> Scenario:
-    """``s`` with its solver and formulation replaced by ``v``'s.
+    """``s`` with its solver, formulation and interface replaced by ``v``'s.
 
     The scenario's ``[solver.options]`` belong to its own solver, so they are kept only
     when ``v`` uses that solver; other settings (``skip_governor``, ``governor_margin``)
@@ -163,6 +170,7 @@ def variant_scenario(s: Scenario, v: Variant) -> Scenario:
     solver = s.solver.model_copy(update={
         "name": v.solver,
         "formulation": v.formulation,
+        "interface": v.interface,
         "options": dict(s.solver.options) if same else {},
     })
     return s.model_copy(update={"solver": solver})
@@ -617,8 +625,6 @@ def simulate_subprocess(loaded: LoadedScenario) -> dict[str, Any]:
         logged step times), ``step_ms`` (median, p90, p99, max of the closed loop) and
         ``error`` (the end of the child's stderr when it failed, else None).
     """
-    from auvctl.log import read_log
-
     with tempfile.TemporaryDirectory(prefix="auvctl-bench-") as tmp:
         d = Path(tmp)
         toml = d / "scenario.toml"
@@ -651,21 +657,34 @@ def simulate_subprocess(loaded: LoadedScenario) -> dict[str, Any]:
         if not log.exists():
             out["error"] = stderr.strip()[-2000:] or f"exit code {code}, no log written"
             return out
-        res = read_log(log)
-        Ts = loaded.scenario.simulation.Ts
-        simulated = (res.n - 1) * Ts
-        out.update({
-            "rows": res.n,
-            "complete": res.complete,
-            "simulated_s": simulated,
-            "real_time_factor": simulated / wall if wall > 0 else None,
-            "log_mb": log.stat().st_size / 1e6,
-            "controller_s": float(np.sum(res.step_time)),
-            "step_ms": _ms_stats(res.step_time[1:]),
-        })
+        try:
+            out.update(_log_figures(log, loaded.scenario.simulation.Ts, wall))
+        except (OSError, KeyError, ValueError) as exc:
+            # the replay figures must not be lost to a log this version cannot read
+            out["error"] = f"cannot read the child's log: {exc}"
+            return out
         if code != 0:
             out["error"] = stderr.strip()[-2000:]
     return out
+
+
+def _log_figures(log: Path, Ts: float, wall: float) -> dict[str, Any]:
+    """Rows, simulated time, real-time factor, size and closed-loop step times of a log,
+    read with h5py alone (the child may run a newer auvctl than this process)."""
+    with h5py.File(log, "r") as f:
+        rows = len(f["time"])
+        step_time = np.asarray(f["solver/step_time"][()], dtype=float)
+        complete = bool(f.attrs.get("complete", False))
+    simulated = (rows - 1) * Ts
+    return {
+        "rows": rows,
+        "complete": complete,
+        "simulated_s": simulated,
+        "real_time_factor": simulated / wall if wall > 0 else None,
+        "log_mb": log.stat().st_size / 1e6,
+        "controller_s": float(np.sum(step_time)),
+        "step_ms": _ms_stats(step_time[1:]),
+    }
 
 
 # ---------------------------------------------------------------------------------------
@@ -744,16 +763,32 @@ def load_bench_scenario(scenario: str | None, overrides: Sequence[str] = (),
     return load_scenario(scenario or DEFAULT_SCENARIO, overrides)
 
 
-def bench_variants(solvers: Sequence[str], formulations: Sequence[str]) -> list[Variant]:
-    """The reference (Clarabel, sparse) first, then every requested combination."""
-    out = [Variant(REFERENCE_SOLVER, REFERENCE_FORMULATION)]
+def bench_variants(solvers: Sequence[str], formulations: Sequence[str],
+                   interfaces: Sequence[str] = ("cvxpy",)) -> list[Variant]:
+    """The reference (Clarabel, sparse, through CVXPY) first, then every requested
+    combination that exists (a direct interface only for DAQP on the condensed QPs).
+
+    Raises
+    ------
+    InputError
+        An unknown formulation or interface, or a direct interface asked for none of the
+        requested solvers and formulations.
+    """
     for f in formulations:
         if f not in FORMULATIONS:
             raise InputError("--formulation", [Problem(f, "expected sparse, condensed or both")])
-        for s in solvers:
-            v = Variant(s, f)
-            if v not in out:
-                out.append(v)
+    for i in interfaces:
+        if i not in INTERFACES:
+            raise InputError("--interface", [Problem(i, "expected cvxpy, direct or both")])
+    out = [Variant(REFERENCE_SOLVER, REFERENCE_FORMULATION)]
+    asked = [Variant(s, f, i) for f in formulations for s in solvers for i in interfaces]
+    valid = [v for v in asked if v.is_valid]
+    if "direct" in interfaces and not any(v.interface == "direct" for v in valid):
+        raise InputError("--interface", [Problem("direct", "the direct interface exists for "
+                                                 "--solvers daqp --formulation condensed only")])
+    for v in valid:
+        if v not in out:
+            out.append(v)
     return out
 
 
@@ -770,6 +805,7 @@ def run_bench(
     from_log: str | Path | None = None,
     solvers: Sequence[str] | None = None,
     formulations: Sequence[str] | None = None,
+    interfaces: Sequence[str] | None = None,
     steps: int | None = None,
     repeat: int = 1,
     simulate: bool = True,
@@ -790,6 +826,9 @@ def run_bench(
         CVXPY solver names; default the scenario's solver.
     formulations : sequence of str, optional
         ``sparse`` and/or ``condensed``; default the scenario's formulation.
+    interfaces : sequence of str, optional
+        ``cvxpy`` and/or ``direct`` (DAQP on the condensed QPs only; other combinations
+        are left out); default the scenario's interface.
     steps : int, optional
         Replay only the first ``steps`` rows (at least 2).
     repeat : int
@@ -818,7 +857,8 @@ def run_bench(
     loaded = load_bench_scenario(scenario, overrides, from_log)
     s = loaded.scenario
     usable, skipped = resolve_solvers(solvers or [s.solver.name])
-    variants = bench_variants(usable, formulations or [s.solver.formulation])
+    variants = bench_variants(usable, formulations or [s.solver.formulation],
+                              interfaces or [s.solver.interface])
     machine_before = machine_info()
     replay = load_replay(loaded, from_log, steps, cache_dir, progress)
 
@@ -839,6 +879,7 @@ def run_bench(
         results.append({
             "solver": v.solver,
             "formulation": v.formulation,
+            "interface": v.interface,
             "label": v.label,
             "reference": v.is_reference,
             **stats,
@@ -886,7 +927,10 @@ def run_bench(
     if simulate:
         if progress is not None:
             progress(f"simulate {s.name} (subprocess)", 0, 1)
-        report["simulate"] = simulate_subprocess(loaded)
+        try:
+            report["simulate"] = simulate_subprocess(loaded)
+        except (OSError, subprocess.SubprocessError) as exc:
+            report["simulate"] = {"exit_code": None, "error": f"cannot run simulate: {exc}"}
         if progress is not None:
             progress(f"simulate {s.name} (subprocess)", 1, 1)
     report["machine"]["load_average_after"] = (list(os.getloadavg())

@@ -661,6 +661,12 @@ class BenchFormulation(StrEnum):
     both = "both"
 
 
+class BenchInterface(StrEnum):
+    cvxpy = "cvxpy"
+    direct = "direct"
+    both = "both"
+
+
 class _BenchProgress:
     """Progress of the bench: a live bar per task on a terminal, a line per task otherwise."""
 
@@ -744,7 +750,8 @@ def _bench_solver_table(report: dict) -> Table:
         mpc = o["qp"].get("mpc", {})
         ok = a["within_tolerance"]
         rel = "—" if a["max_rel"] is None else f"[{'green' if ok else 'red'}]{a['max_rel']:.1e}[/]"
-        t.add_row(v["solver"] + (" (ref)" if v["reference"] else ""), v["formulation"],
+        form = v["formulation"] + ("" if v["interface"] == "cvxpy" else f"/{v['interface']}")
+        t.add_row(v["solver"] + (" (ref)" if v["reference"] else ""), form,
                   _ms(v["build_ms"], 1), _ms(v["first_step_ms"], 1),
                   _ms(o["step_ms"]["median"]), _ms(o["step_ms"]["p99"]),
                   _ms(o["step_ms"]["max"]),
@@ -775,7 +782,8 @@ def _print_bench(report: dict, path: Path) -> None:
     sim = report["simulate"]
     if sim is not None:
         if sim.get("rows") is None:
-            wide.print(f"[red]simulate failed[/] (exit code {sim['exit_code']})")
+            wide.print(f"[red]simulate failed[/] (exit code {sim['exit_code']}): "
+                       f"{escape(str(sim.get('error') or ''))}", soft_wrap=True)
         else:
             st = sim["step_ms"]
             wide.print(
@@ -807,6 +815,7 @@ def _print_bench(report: dict, path: Path) -> None:
     epilog="[bold]Examples[/]\n\n"
     "auvctl bench   (Case 1, the scenario's solver, then a full simulate)\n\n"
     "auvctl bench --solvers clarabel,osqp,piqp,daqp --formulation both --repeat 3\n\n"
+    "auvctl bench --solvers daqp --formulation condensed --interface both\n\n"
     "auvctl bench case2_test1 --set simulation.duration=30 --no-simulate\n\n"
     "auvctl bench --from-log outputs/case1_spiral.h5 --steps 500 --solvers daqp "
     "--formulation condensed",
@@ -827,6 +836,12 @@ def bench(
         BenchFormulation | None,
         typer.Option("--formulation", help="Formulation of the two QPs. Default: the "
                      "scenario's.", show_default=False),
+    ] = None,
+    interface: Annotated[
+        BenchInterface | None,
+        typer.Option("--interface", help="How the solver is called: through CVXPY, or "
+                     "direct (DAQP on the condensed QPs only). Default: the scenario's.",
+                     show_default=False),
     ] = None,
     steps: Annotated[
         int | None,
@@ -862,6 +877,10 @@ def bench(
     if formulation is not None:
         forms = ["sparse", "condensed"] if formulation == BenchFormulation.both else [
             formulation.value]
+    interfaces = None
+    if interface is not None:
+        interfaces = ["cvxpy", "direct"] if interface == BenchInterface.both else [
+            interface.value]
     if output.is_dir():
         fail(f"{output}: is a folder; give a file name for the JSON report")
     with user_errors():
@@ -877,7 +896,8 @@ def bench(
             with warnings.catch_warnings(record=True) as caught, _BenchProgress() as progress:
                 warnings.simplefilter("always")
                 report = run_bench(scenario, overrides=list(set_ or []), from_log=from_log,
-                                   solvers=solver_list, formulations=forms, steps=steps,
+                                   solvers=solver_list, formulations=forms,
+                                   interfaces=interfaces, steps=steps,
                                    repeat=repeat, simulate=simulate_, progress=progress)
         except KeyboardInterrupt:
             fail("bench interrupted; no report written", EXIT_INTERRUPTED)
@@ -885,7 +905,7 @@ def bench(
         path = write_report(report, output)
     _print_bench(report, path)
     sim = report["simulate"]
-    if sim is not None and sim["exit_code"] != 0:
+    if sim is not None and (sim["exit_code"] != 0 or sim.get("rows") is None):
         fail(f"the simulate subprocess failed (exit code {sim['exit_code']}): "
              f"{sim.get('error') or ''}".strip(), EXIT_FAILED)
 

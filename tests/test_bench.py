@@ -279,10 +279,12 @@ def test_solvers_side_by_side_agree_with_the_default_path(tmp_path):
     if "DAQP" not in available_qp_solvers():
         pytest.skip("DAQP is not installed")
     report = run_bench("case2_test1", overrides=SHORT, solvers=["clarabel", "daqp"],
-                       formulations=["condensed"], steps=20, simulate=False,
-                       cache_dir=tmp_path)
+                       formulations=["condensed"], interfaces=["cvxpy", "direct"], steps=20,
+                       simulate=False, cache_dir=tmp_path)
     labels = [v["label"] for v in report["variants"]]
-    assert labels == ["CLARABEL/sparse", "CLARABEL/condensed", "DAQP/condensed"]
+    # the direct interface exists for DAQP on the condensed QPs only
+    assert labels == ["CLARABEL/sparse", "CLARABEL/condensed", "DAQP/condensed",
+                      "DAQP/condensed/direct"]
     for v in report["variants"]:
         assert v["overall"]["steps"] == 19
         assert v["ratio_to_fastest"] >= 1.0
@@ -328,6 +330,7 @@ def test_resolve_solvers_keeps_the_order_and_drops_duplicates():
     (["--solvers", "clarabel,notasolver"], "NOTASOLVER: not a CVXPY solver"),
     (["--solvers", ","], "no solver given"),
     (["--formulation", "dense"], "dense"),
+    (["--interface", "direct", "--solvers", "clarabel"], "the direct interface exists for"),
     (["--steps", "1"], "--steps"),
     (["--repeat", "0"], "--repeat"),
     (["--set", "controller.N=1"], "controller.N"),
@@ -389,3 +392,23 @@ def test_every_solve_call_is_counted_inside_its_step(sim_log):
     # the solves happen inside the step: the rest of the step is not negative
     assert np.all(run.update_s >= 0)
     assert np.all(gov["time"] + mpc["time"] <= run.step_s)
+
+
+def test_a_failing_simulate_keeps_the_replay_report_and_exits_1(tmp_path, monkeypatch):
+    import sys
+
+    monkeypatch.chdir(tmp_path)
+    false = Path("/bin/false")
+    if not false.exists():
+        pytest.skip("no /bin/false")
+    # the child "python" exits 1 at once, writing no log
+    monkeypatch.setattr(sys, "executable", str(false))
+    out = tmp_path / "b.json"
+    result = invoke("bench", "case2_test1", "--set", SHORT[0], "--steps", "4", "-o", out)
+    no_traceback(result)
+    assert result.exit_code == 1, result.output
+    assert "simulate subprocess failed" in " ".join(result.output.split())
+    report = json.loads(out.read_text())
+    assert report["variants"][0]["overall"]["steps"] == 3
+    assert report["simulate"]["exit_code"] == 1
+    assert report["simulate"]["error"]
