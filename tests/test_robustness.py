@@ -924,7 +924,8 @@ def test_a_programming_error_in_the_controller_is_not_hidden():
 
 #: found by tests/test_properties.py: RK4 at h = 0.49 s diverges (w ~ -54 m/s, q ~ 75
 #: rad/s at step 4); the condensed governor's Hessian, ~1e26 there, is numerically
-#: indefinite, and its Cholesky factorisation raises where the sparse form copes
+#: indefinite, and its Cholesky factorisation raised where the sparse form copes; such a
+#: failure now counts as a failed solve and the fallbacks take over
 DIVERGING_CONDENSED = {
     "name": "diverging", "simulation": {"Ts": 0.486968, "duration": 1.947872, "substeps": 1},
     "reference": {"type": "spiral", "radius": 1.0, "omega": 0.0, "climb_rate": 0.0,
@@ -937,21 +938,16 @@ DIVERGING_CONDENSED = {
 }
 
 
-def test_the_condensed_failure_on_a_diverging_state_is_a_clean_stop_through_the_cli(tmp_path):
+def test_the_condensed_failure_on_a_diverging_state_falls_back_through_the_cli(tmp_path):
     scenario = write_toml(tmp_path / "diverging.toml", DIVERGING_CONDENSED)
     path = tmp_path / "diverging.h5"
     result = invoke("simulate", scenario, "-o", path, "--quiet")
-    if result.exit_code == 0:  # the condensed form copes now (see the xfail below)
-        with h5py.File(path) as f:
-            assert bool(f.attrs["complete"]) and f["time"].shape == (5,)
-        return
-    assert_user_error(result, "controller failed", "LinAlgError", code=1)
+    assert result.exit_code == 0, result.output
     with h5py.File(path) as f:
-        assert not bool(f.attrs["complete"]) and f["time"].shape == (4,)
+        assert bool(f.attrs["complete"]) and f["time"].shape == (5,)
+        assert np.any(f["solver/governor/status"][:] == 3)  # SolveStatus.ERROR
 
 
-@pytest.mark.xfail(strict=True, reason="condensed governor: Cholesky of a numerically "
-                   "indefinite Hessian on a diverging state raises (reported to the lead)")
 def test_condensed_copes_with_a_diverging_state_as_the_sparse_form_does():
     from auvctl.run import run_scenario
 

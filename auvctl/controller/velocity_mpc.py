@@ -172,10 +172,22 @@ class VelocityFormMPC:
         out[:3] = np.clip(y_d[:3], lim.box_lo, lim.box_hi)
         return out
 
-    def reachable_reference(self, y_d: Array, x: Array) -> tuple[Array, SolveRecord, Array | None]:
-        """Solve (20) (data already written); fall back to ``r(k-1)``, then ``y(k)``."""
+    def _update_and_solve(self, qp, *data) -> SolveRecord:
+        """Write the step's data into ``qp`` and solve it. Data a QP cannot take (the
+        condensed Hessian of a diverging state is not numerically positive definite, say)
+        count as a failed solve, so the fallbacks take over."""
+        try:
+            qp.update(*data)
+        except (ValueError, ArithmeticError) as exc:  # LinAlgError is a ValueError
+            rec = SolveRecord(status=SolveStatus.ERROR)
+            rec.message = f"{type(exc).__name__}: {exc}"  # type: ignore[attr-defined]
+            return rec
+        return self.solve(qp.problem, qp.variables)
+
+    def reachable_reference(self, rec: SolveRecord, x: Array) -> tuple[Array, SolveRecord,
+                                                                       Array | None]:
+        """The outcome of (20); on failure fall back to ``r(k-1)``, then ``y(k)``."""
         g = self.governor
-        rec = self.solve(g.problem, g.variables)
         if rec.status in USABLE:
             rec.objective = g.objective()
             return g.reference(), rec, g.plan()
@@ -195,17 +207,15 @@ class VelocityFormMPC:
         if target is not None and self._last_reachable:
             # (22) with r = target: feasible exactly when the target is reachable, and then
             # it is the minimiser of (20)
-            m.update(model, x, x_prev, tau_prev, target, use_Q2)
-            rec_m = self.solve(m.problem, m.variables)
+            rec_m = self._update_and_solve(m, model, x, x_prev, tau_prev, target, use_Q2)
             if rec_m.status in USABLE:
                 r, rec_g = target, SolveRecord(status=SolveStatus.SKIPPED)
             else:
                 rec_m = None
         if rec_m is None:
-            self.governor.update(model, x, x_prev, tau_prev, y_d)
-            r, rec_g, governor_plan = self.reachable_reference(y_d, x)
-            m.update(model, x, x_prev, tau_prev, r, use_Q2)
-            rec_m = self.solve(m.problem, m.variables)
+            rec_g = self._update_and_solve(self.governor, model, x, x_prev, tau_prev, y_d)
+            r, rec_g, governor_plan = self.reachable_reference(rec_g, x)
+            rec_m = self._update_and_solve(m, model, x, x_prev, tau_prev, r, use_Q2)
         # a heuristic for the order of the solves only (exactness comes from the MPC test
         # above), so a loose tolerance that absorbs solver accuracy is right here
         self._last_reachable = target is not None and bool(
