@@ -296,18 +296,11 @@ class DisturbanceSettings(StrictModel):
 
 @functools.cache
 def qp_solvers() -> tuple[str, ...]:
-    """Installed CVXPY solvers that can solve the controller's QPs: CVXPY's QP solvers, and
-    its conic solvers with second-order cones (CVXPY passes them the QP as a cone program).
-    An LP-only solver such as ``SCIPY`` is installed with CVXPY but is not one of them."""
-    import cvxpy as cp
-    from cvxpy.constraints import SOC
-    from cvxpy.reductions.solvers.defines import QP_SOLVERS, SOLVER_MAP_CONIC
+    """Installed CVXPY solvers that can solve the controller's QPs (see
+    `auvctl.controller.solve.installed_qp_solvers`)."""
+    from auvctl.controller.solve import installed_qp_solvers
 
-    def takes_qp(name: str) -> bool:
-        conic = SOLVER_MAP_CONIC.get(name)
-        return name in QP_SOLVERS or (conic is not None and SOC in conic.SUPPORTED_CONSTRAINTS)
-
-    return tuple(sorted(n for n in cp.installed_solvers() if takes_qp(n)))
+    return tuple(installed_qp_solvers())
 
 
 @functools.lru_cache(maxsize=64)

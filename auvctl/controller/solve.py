@@ -37,10 +37,17 @@ DEFAULT_OPTIONS: dict[str, dict[str, Any]] = {
 
 
 def installed_qp_solvers() -> list[str]:
-    """CVXPY solvers installed here that accept QPs."""
-    from cvxpy.reductions.solvers.defines import QP_SOLVERS
+    """Installed CVXPY solvers that can solve the controller's QPs: CVXPY's QP solvers, and
+    its conic solvers with second-order cones (CVXPY passes them the QP as a cone program).
+    An LP-only solver such as ``SCIPY`` is installed with CVXPY but is not one of them."""
+    from cvxpy.constraints import SOC
+    from cvxpy.reductions.solvers.defines import QP_SOLVERS, SOLVER_MAP_CONIC
 
-    return [s for s in QP_SOLVERS if s in cp.installed_solvers()]
+    def takes_qp(name: str) -> bool:
+        conic = SOLVER_MAP_CONIC.get(name)
+        return name in QP_SOLVERS or (conic is not None and SOC in conic.SUPPORTED_CONSTRAINTS)
+
+    return sorted(n for n in cp.installed_solvers() if takes_qp(n))
 
 
 class CvxpySolve:
