@@ -19,7 +19,7 @@ from auvctl.controller.base import Fallback, SolveStatus
 from auvctl.errors import InputError
 from auvctl.log import SCHEMA_VERSION, read_log, write_log
 from auvctl.run import run_scenario
-from auvctl.scenario import load_scenario, scenario_from_text
+from auvctl.scenario import ControllerSettings, load_scenario, scenario_from_text
 from auvctl.simulator import SOLVER_FIELDS
 
 DURATION, TS = 2.0, 0.1
@@ -121,7 +121,8 @@ def test_root_attributes(log_path, run):
         assert stored["simulation"]["duration"] == DURATION
         assert stored["simulation"]["seed"] == 7
         assert stored["workspace"] == {"x": 16.0, "y": 25.0}
-        assert stored["controller"]["Nu"] == 5  # a default, not in the shipped file
+        # a default, not in the shipped file
+        assert stored["controller"]["Nu"] == ControllerSettings().Nu
 
 
 def test_read_log_gives_back_the_arrays_and_the_run_metadata(log_path, run):
