@@ -537,9 +537,3 @@ def load_scenario(name_or_path: str | Path, overrides: Sequence[str] = ()) -> Lo
 def scenario_from_text(text: str, source: str = "<scenario>") -> LoadedScenario:
     """Validate a scenario given as TOML text (e.g. the copy stored in a log)."""
     return scenario_from_dict(parse_toml(text, source), source)
-
-
-def warn_scenario(loaded: LoadedScenario) -> None:
-    """Issue the scenario's warnings as Python warnings (library use)."""
-    for w in loaded.warnings:
-        warnings.warn(f"{loaded.source}: {w}", stacklevel=2)

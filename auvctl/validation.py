@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import re
 import tomllib
 from pathlib import Path
@@ -185,13 +184,3 @@ def validate(model: type[M], data: dict[str, Any], source: str) -> M:
         return model.model_validate(data)
     except ValidationError as exc:
         raise InputError(source, problems_from(exc, data=data)) from None
-
-
-def check_finite(values: Any, what: str) -> None:
-    """Raise `ValueError` unless every number in ``values`` is finite."""
-    flat = values if isinstance(values, (list, tuple)) else [values]
-    for v in flat:
-        if isinstance(v, (list, tuple)):
-            check_finite(v, what)
-        elif not math.isfinite(float(v)):
-            raise ValueError(f"{what} must be finite")
