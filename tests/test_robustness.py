@@ -863,7 +863,9 @@ def test_same_scenario_overrides_and_seed_give_identical_logs_and_from_reproduce
                            str(second), "--quiet"], cwd=tmp_path, capture_output=True,
                           text=True, timeout=300, env=env)
     assert proc.returncode == 0, proc.stderr
-    _assert_same_run(first, second, skip_attrs=set())
+    # `source` is provenance: the other interpreter, started elsewhere, may resolve the
+    # shipped name to the installed package's copy of the same file
+    _assert_same_run(first, second, skip_attrs={"source"})
     with h5py.File(first) as f:  # the comparison covered both QPs and the random waves
         assert np.any(f["solver/governor/status"][()] == 0)
         assert np.any(f["solver/mpc/status"][()] == 0)
