@@ -52,7 +52,6 @@ from auvctl.scenario import (
     Scenario,
     load_scenario,
     qp_solvers,
-    scenario_from_dict,
 )
 
 #: version of the JSON report's layout
@@ -752,14 +751,9 @@ def load_bench_scenario(scenario: str | None, overrides: Sequence[str] = (),
                         from_log: str | Path | None = None) -> LoadedScenario:
     """The scenario to bench: by name or path, or the one stored in ``from_log``."""
     if from_log is not None:
-        from auvctl.log import read_log
-        from auvctl.validation import parse_toml
+        from auvctl.log import scenario_from_log
 
-        text = read_log(from_log).metadata["scenario"]
-        source = f"{from_log} (stored scenario)"
-        loaded = scenario_from_dict(parse_toml(text, source), source, overrides)
-        loaded.source = str(from_log)
-        return loaded
+        return scenario_from_log(from_log, overrides)
     return load_scenario(scenario or DEFAULT_SCENARIO, overrides)
 
 

@@ -253,17 +253,12 @@ def _link_latest(path: Path) -> None:
 
 
 def _load(scenario: str | None, overrides: list[str], from_log: Path | None) -> Any:
-    from auvctl.scenario import load_scenario, scenario_from_dict
-    from auvctl.validation import parse_toml
+    from auvctl.scenario import load_scenario
 
     if from_log is not None:
-        from auvctl.log import read_log
+        from auvctl.log import scenario_from_log
 
-        text = read_log(from_log).metadata["scenario"]
-        source = f"{from_log} (stored scenario)"
-        loaded = scenario_from_dict(parse_toml(text, source), source, overrides)
-        loaded.source = str(from_log)
-        return loaded
+        return scenario_from_log(from_log, overrides)
     return load_scenario(str(scenario), overrides)
 
 

@@ -17,8 +17,9 @@ import contextlib
 import datetime as _dt
 import os
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import h5py
 import numpy as np
@@ -27,6 +28,9 @@ from auvctl import __version__
 from auvctl.controller.base import Fallback, SolveStatus
 from auvctl.errors import AuvctlError, InputError, Problem
 from auvctl.simulator import SOLVER_FIELDS, SimulationResult
+
+if TYPE_CHECKING:
+    from auvctl.scenario import LoadedScenario
 
 #: value of the root attribute ``format`` of every auvctl log
 LOG_FORMAT = "auvctl-log"
@@ -321,3 +325,22 @@ def read_log(path: str | Path) -> SimulationResult:
             raise _bad(path, "truncated: the file is shorter than its HDF5 header says "
                              "(a copy or write was cut off)") from None
         raise _bad(path, f"cannot be read, the file is damaged (HDF5 says: {exc})") from None
+
+
+def scenario_from_log(path: str | Path, overrides: Sequence[str] = ()) -> LoadedScenario:
+    """The scenario stored in a log, with further ``KEY=VALUE`` overrides on top; its
+    ``source`` is the log (for ``auvctl simulate --from`` and ``auvctl bench --from-log``).
+
+    Raises
+    ------
+    InputError
+        The log cannot be read, or its stored scenario is not valid.
+    """
+    from auvctl.scenario import scenario_from_dict
+    from auvctl.validation import parse_toml
+
+    text = read_log(path).metadata["scenario"]
+    source = f"{path} (stored scenario)"
+    loaded = scenario_from_dict(parse_toml(text, source), source, overrides)
+    loaded.source = str(path)
+    return loaded
