@@ -1,4 +1,4 @@
-"""The ``auvctl`` command line: simulate, validate, plot and sweep.
+"""The ``auvctl`` command line: simulate, validate, plot, sweep and bench.
 
 Exit codes: 0 success; 1 a run stopped early (diverged) or a sweep run failed; 2 a user
 error (bad scenario, missing or bad file, bad option), reported as one message without a
