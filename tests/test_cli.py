@@ -21,8 +21,8 @@ from auvctl.log import read_log
 from auvctl.scenario import shipped_scenarios
 
 runner = CliRunner()
-SHORT = ["--set", "simulation.duration=3"]  # 30 control steps
-ROWS = 31  # t_k = k Ts, k = 0..30
+SHORT = ["--set", "simulation.duration=20"]  # 200 control steps: tens of seconds simulated
+ROWS = 201  # t_k = k Ts, k = 0..200
 
 
 def invoke(*args: str):
@@ -157,7 +157,7 @@ def test_simulate_writes_a_log_of_spec_7(log):
     with h5py.File(log) as f:
         assert f.attrs["format"] == "auvctl-log"
         assert f.attrs["seed"] == 3
-        assert list(f.attrs["overrides"]) == ["simulation.duration=3", "simulation.seed=3"]
+        assert list(f.attrs["overrides"]) == [SHORT[1], "simulation.seed=3"]
         assert bool(f.attrs["complete"]) and f.attrs["stop_reason"] == ""
         assert f["time"].shape == (ROWS,) and f["time"].is_scale
         for name in ("state/eta", "state/nu", "reference/desired", "reference/reachable",
@@ -167,7 +167,7 @@ def test_simulate_writes_a_log_of_spec_7(log):
             assert f[name].dims[0][0] == f["time"]
         assert f["prediction/dnu"].shape[0] == ROWS
         stored = tomllib.loads(f.attrs["scenario"])
-    assert stored["simulation"]["seed"] == 3 and stored["simulation"]["duration"] == 3.0
+    assert stored["simulation"]["seed"] == 3 and stored["simulation"]["duration"] == 20.0
 
 
 def test_simulate_prints_the_summary_table(tmp_path):
