@@ -186,7 +186,7 @@ class ControllerSettings(StrictModel):
 
     type: Literal["velocity", "baseline"] = "velocity"
     """``velocity`` (the paper's proposed controller) or ``baseline`` ("MPC [31]")."""
-    N: Annotated[int, Field(ge=2)] = 20
+    N: Annotated[int, Field(ge=2, le=1000)] = 20
     """Prediction horizon, steps."""
     Nu: PositiveInt = 8
     """Control horizon, steps (``Nu <= N``); the input is held after it. The paper gives no

@@ -114,6 +114,7 @@ BAD_VALUES = [
     ("simulation.substeps", 0, "greater than 0"),
     ("simulation.seed", -1, "greater than or equal to 0"),
     ("controller.N", 1, "greater than or equal to 2"),
+    ("controller.N", 100_000, "less than or equal to 1000"),  # would take minutes to compile
     ("controller.Nu", 0, "greater than 0"),
     ("controller.Nu", 21, "must not exceed N = 20"),
     ("limits.tau_max[0]", 0.0, "greater than 0"),
