@@ -12,9 +12,8 @@ import cvxpy as cp
 import h5py
 import numpy as np
 import pytest
-from typer.testing import CliRunner
+from cli_helpers import invoke, no_traceback
 
-import auvctl.cli as cli
 from auvctl.bench import (
     AGREEMENT_TOLERANCE,
     ReplayRun,
@@ -32,7 +31,6 @@ from auvctl.bench import (
 )
 from auvctl.controller.base import ControlStep, SolveStatus
 
-runner = CliRunner()
 SHORT = ["simulation.duration=3"]  # 30 control steps, 31 rows
 
 # Case 2 with a 0.5 m first leg (2 s at 0.25 m/s: rows k = 0..20 on the trajectory), then a
@@ -45,15 +43,6 @@ PHASED = [
     "reference.docking.speed=0.5",
 ]
 PHASE_ROWS = {"trajectory": 21, "transition": 5, "hold": 5}
-
-
-def invoke(*args: object):
-    return runner.invoke(cli.app, [str(a) for a in args])
-
-
-def no_traceback(result) -> None:
-    assert "Traceback" not in result.output
-    assert result.exception is None or isinstance(result.exception, SystemExit)
 
 
 @pytest.fixture(scope="module")

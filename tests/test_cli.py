@@ -12,7 +12,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from typer.testing import CliRunner
+from cli_helpers import invoke, no_traceback
 
 import auvctl.cli as cli
 import auvctl.run
@@ -20,18 +20,8 @@ from auvctl import __version__
 from auvctl.log import read_log
 from auvctl.scenario import shipped_scenarios
 
-runner = CliRunner()
 SHORT = ["--set", "simulation.duration=20"]  # 200 control steps: tens of seconds simulated
 ROWS = 201  # t_k = k Ts, k = 0..200
-
-
-def invoke(*args: str):
-    return runner.invoke(cli.app, [str(a) for a in args])
-
-
-def no_traceback(result) -> None:
-    assert "Traceback" not in result.output
-    assert result.exception is None or isinstance(result.exception, SystemExit)
 
 
 @pytest.fixture(scope="module")

@@ -18,16 +18,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import tomli_w
+from cli_helpers import invoke
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
-from typer.testing import CliRunner
 
-import auvctl.cli as cli
 from auvctl.log import read_log, write_log
 from auvctl.run import run_scenario
 from auvctl.scenario import scenario_dir, scenario_from_text
-
-runner = CliRunner()
 
 # ---------------------------------------------------------------------------------------
 # 1. random valid scenarios run
@@ -234,7 +231,7 @@ def _assert_clean(result, source: str) -> None:
 def test_mutated_scenario_files_never_give_a_traceback(text, tmp_path):
     path: Path = tmp_path / "mutated.toml"
     path.write_text(text, encoding="utf-8", errors="surrogatepass")
-    result = runner.invoke(cli.app, ["validate", str(path)])
+    result = invoke("validate", path)
     event(f"exit {result.exit_code}")
     _assert_clean(result, str(path))
 
@@ -254,7 +251,7 @@ def test_random_set_items_never_give_a_traceback(items):
     args = ["validate", "case2_test2"]
     for key, eq, value in items:
         args += ["--set", f"{key}{eq}{value}"]
-    result = runner.invoke(cli.app, args)
+    result = invoke(*args)
     event(f"exit {result.exit_code}")
     assert result.exception is None or isinstance(result.exception, SystemExit), (
         repr(result.exception), args, result.output)
@@ -269,4 +266,4 @@ def test_a_few_mutations_by_hand(tmp_path, text):
     # examples hypothesis may or may not draw: empty, a byte-order mark, a cut-off file
     path = tmp_path / "hand.toml"
     path.write_text(text, encoding="utf-8")
-    _assert_clean(runner.invoke(cli.app, ["validate", str(path)]), str(path))
+    _assert_clean(invoke("validate", path), str(path))

@@ -24,20 +24,14 @@ import h5py
 import numpy as np
 import pytest
 import tomli_w
-from typer.testing import CliRunner
+from cli_helpers import invoke
 
-import auvctl.cli as cli
 import auvctl.run
 from auvctl.errors import InputError
 from auvctl.scenario import load_scenario, scenario_from_text
 from auvctl.vehicle import DATA_DIR
 
-runner = CliRunner()
 DELETE = object()  # marker: remove the key
-
-
-def invoke(*args: Any):
-    return runner.invoke(cli.app, [str(a) for a in args])
 
 
 def assert_user_error(result, *words: str, code: int = 2) -> None:
