@@ -124,14 +124,9 @@ class BaselineMPC:
             tau = plan[0]
             dnu = self.mpc.predicted_dnu(x[6:])
         else:
-            shifted = self.memory.next_shifted()
-            if shifted is not None:
-                rec.fallback = Fallback.SHIFTED_PLAN
-                tau = tau_prev + shifted
-            else:
-                rec.fallback = Fallback.HOLD
-                tau = tau_prev.copy()
-                degraded = True
+            dtau, rec.fallback = self.memory.fallback()
+            tau = tau_prev + dtau
+            degraded = rec.fallback == Fallback.HOLD
         tmax = self.limits.tau_max
         return ControlStep(tau=np.clip(tau, -tmax, tmax), desired=y_d, reachable=y_d.copy(),
                            solves={"mpc": rec}, dnu=dnu, degraded=degraded)

@@ -89,6 +89,14 @@ class PlanMemory:
             return None
         return self.plan[self.shift]
 
+    def fallback(self) -> tuple[Array, Fallback]:
+        """The increment to apply when no QP gave a plan: the next one of the shifted plan,
+        or zero (hold ``tau(k-1)``, the run is degraded) when the plan is used up."""
+        shifted = self.next_shifted()
+        if shifted is not None:
+            return shifted, Fallback.SHIFTED_PLAN
+        return np.zeros(6), Fallback.HOLD
+
 
 class VelocityFormMPC:
     """The velocity-form LPV-MPC with the reachable-reference governor (Algorithm 1).
@@ -235,14 +243,8 @@ class VelocityFormMPC:
             dtau = governor_plan[0]
             dnu = self.governor.predicted_dnu()
         else:
-            shifted = self.memory.next_shifted()
-            if shifted is not None:
-                rec_m.fallback = Fallback.SHIFTED_PLAN
-                dtau = shifted
-            else:
-                rec_m.fallback = Fallback.HOLD
-                dtau = np.zeros(6)
-                degraded = True
+            dtau, rec_m.fallback = self.memory.fallback()
+            degraded = rec_m.fallback == Fallback.HOLD
         # eq. (23); the clip only removes solver-tolerance overshoot of |tau| <= tau_max
         tmax = self.limits.tau_max
         tau = np.clip(tau_prev + dtau, -tmax, tmax)
