@@ -340,7 +340,7 @@ def simulate(
     overrides = with_fast(set_, fast) + ([f"simulation.seed={seed}"] if seed is not None
                                          else [])
     with user_errors():
-        from auvctl.controller.solve import check_solver
+        from auvctl.controller.factory import check_solver
         from auvctl.log import write_log
         from auvctl.run import run_scenario
 
@@ -430,7 +430,7 @@ def validate(
 ) -> None:
     """Check a scenario and its vehicle file."""
     with user_errors():
-        from auvctl.controller.solve import check_solver
+        from auvctl.controller.factory import check_solver
         from auvctl.scenario import load_scenario
         from auvctl.vehicle import load_vehicle
 

@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from auvctl.controller.solve import check_solver
+from auvctl.controller.factory import check_solver
 from auvctl.errors import InputError, Problem
 from auvctl.files import atomic_write
 from auvctl.metrics import label, unit

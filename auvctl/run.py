@@ -9,8 +9,7 @@ import numpy as np
 
 from auvctl import __version__
 from auvctl.controller.base import Controller
-from auvctl.controller.factory import build_controller
-from auvctl.controller.solve import check_solver
+from auvctl.controller.factory import build_controller, check_solver
 from auvctl.environment import WaveModel
 from auvctl.errors import InputError, Problem
 from auvctl.estimator.base import Estimator
@@ -67,8 +66,12 @@ def build_plant(s: Scenario, vehicle: Vehicle, substeps: int | None = None) -> P
     c = s.disturbance.current
     current = np.asarray(c.velocity_ned, dtype=float) if c.enabled else None
     # the numpy path's head start is worth its import saving only for cheap intervals: a
-    # plant of many sub-steps goes to the kernel (the same numbers) sooner
+    # plant of many sub-steps goes to the kernel (the same numbers) sooner; a run that will
+    # get there anyway pays the kernel's load either way, so it takes the kernel from the
+    # start
     compile_after = min(COMPILE_AFTER, max(1, COMPILE_AFTER * 10 // n))
+    if s.simulation.steps >= compile_after:
+        compile_after = 0
     return Plant(vehicle, waves, current, compile_after=compile_after)
 
 

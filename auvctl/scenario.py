@@ -347,7 +347,7 @@ class SolverSettings(StrictModel):
     `auvctl.controller.solve.qp_solvers`), in any case."""
     options: dict[str, float | int | bool | str] = {}
     """Passed to the solver as keyword arguments; checked on a trivial QP before a run
-    (`auvctl.controller.solve.check_solver`)."""
+    (`auvctl.controller.factory.check_solver`)."""
     formulation: Literal["sparse", "condensed"] = "sparse"
     """``sparse``: the stage-wise CVXPY problems that read like the paper; ``condensed``:
     the same QPs with the prediction eliminated (small dense QPs for active-set solvers)."""
@@ -377,14 +377,14 @@ class SolverSettings(StrictModel):
                                            f"{data['preset']!r}, which sets {key} = "
                                            f"{value!r}; give one of them")
         # whether DAQP is installed is asked with the other solver checks, before the run
-        # (`auvctl.controller.solve.check_solver`)
+        # (`auvctl.controller.factory.check_solver`)
         return {**data, **preset}
 
     @field_validator("name")
     @classmethod
     def _upper_case(cls, name: str) -> str:
         # whether the solver is installed and takes these options is asked when the run is
-        # built (`auvctl.controller.solve.check_solver`): the schema does not load solvers
+        # built (`auvctl.controller.factory.check_solver`): the schema does not load solvers
         return name.strip().upper()
 
     @model_validator(mode="after")

@@ -38,7 +38,7 @@ from typing import Any, Protocol
 import numpy as np
 import tomli_w
 
-from auvctl.controller.solve import check_solver
+from auvctl.controller.factory import check_solver
 from auvctl.errors import AuvctlError, InputError, Problem
 from auvctl.files import atomic_write
 from auvctl.log import read_log, write_log

@@ -11,12 +11,11 @@ import cvxpy as cp
 import numpy as np
 import pytest
 
-from auvctl.controller.base import Fallback, SolveRecord, SolveStatus
+from auvctl.controller.base import ConstraintSet, Fallback, SolveRecord, SolveStatus
 from auvctl.controller.condensed import CondensedGovernor, CondensedMPC
 from auvctl.controller.lpv import lpv_model
 from auvctl.controller.solve import CvxpySolve
 from auvctl.controller.velocity_form import (
-    ConstraintSet,
     ReachableReferenceProblem,
     VelocityMPCProblem,
 )

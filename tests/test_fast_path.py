@@ -4,14 +4,19 @@ and CVXPY, and the ``solver.preset = "fast"`` switch (``--fast``)."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 from cli_helpers import invoke, no_traceback
 
 from auvctl.controller import constraint_set, weights
 from auvctl.controller.condensed import CondensedGovernor, CondensedMPC, CondensedPrediction
+from auvctl.controller.direct import DirectDAQP
 from auvctl.controller.lpv import lpv_model
-from auvctl.controller.solve import CvxpySolve, DirectDAQP
+from auvctl.controller.solve import CvxpySolve
+from auvctl.controller.velocity_mpc import KERNELS_AFTER
 from auvctl.log import read_log
 from auvctl.scenario import load_scenario
 
@@ -108,8 +113,9 @@ def test_warm_started_daqp_on_two_sided_rows_gives_the_cvxpy_answer(logs):
     N, Nu = s.controller.N, s.controller.Nu
     Bnu = TS * vehicle.M_inv
     mpcs = {name: CondensedMPC(N, Nu, Bnu, limits, w.Q1, w.Q2, w.R)
-            for name in ("warm", "cold", "cvxpy")}
+            for name in ("warm", "cold", "all rows", "cvxpy")}
     solvers = {"warm": DirectDAQP(), "cold": DirectDAQP(warm_start=False),
+               "all rows": DirectDAQP(screen=False),
                "cvxpy": CvxpySolve("CLARABEL", {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10,
                                                 "tol_feas": 1e-10})}
     iterations = {"warm": 0, "cold": 0}
@@ -131,9 +137,52 @@ def test_warm_started_daqp_on_two_sided_rows_gives_the_cvxpy_answer(logs):
                                                       abs=1e-10)
                 iterations[name] += rec.iterations
         np.testing.assert_allclose(u["warm"] / scale, u["cold"] / scale, atol=1e-8)
+        # the screened rows give the answer of all rows (the same QP, DAQP's accuracy)
+        np.testing.assert_allclose(u["warm"] / scale, u["all rows"] / scale, atol=1e-8)
         np.testing.assert_allclose(u["warm"] / scale, u["cvxpy"] / scale, atol=1e-5)
     # the warm start saves iterations (a count, not a time)
     assert iterations["warm"] < iterations["cold"], iterations
+
+
+def _box_qp(c, lo, hi):
+    """``min ||u - c||^2`` s.t. ``lo <= u <= hi`` as a `DenseQP` with paired rows
+    (``u <= hi``, ``-u <= -lo``) and no equality: its answer is ``clip(c, lo, hi)``."""
+    from auvctl.controller.condensed import DenseQP
+
+    n = len(c)
+    qp = DenseQP(n, 2 * n, 0)
+    qp.pairs = [(slice(0, n), slice(n, 2 * n))]
+    qp.set(np.eye(n), -np.asarray(c, float), float(np.dot(c, c)),
+           np.vstack((np.eye(n), -np.eye(n))), np.concatenate((hi, -np.asarray(lo))))
+    return qp
+
+
+def test_screening_adds_the_rows_the_answer_violates_until_none_is():
+    # the first solve has no active rows to start from, so it solves the unconstrained
+    # QP; its answer violates the bounds of u0, u2 and u3, which join; the answer is then
+    # the projection of c on the box, by hand
+    c = np.array([3.0, 0.2, -5.0, 1.5])
+    lo, hi = np.full(4, -1.0), np.full(4, 1.0)
+    qp = _box_qp(c, lo, hi)
+    solve = DirectDAQP()
+    rec = solve(qp)
+    assert rec.status == 0
+    np.testing.assert_allclose(qp.solution, np.clip(c, lo, hi), atol=1e-12)
+    assert rec.objective == pytest.approx(np.sum((np.clip(c, lo, hi) - c) ** 2), rel=1e-12)
+    # the active set it ended with: upper bounds of u0, u3, lower bound of u2
+    assert list(qp.workspace["warm"]) == [1, 0, 3, 1]
+    # the next QP starts from it: with the same bounds active, one round, all rows met
+    qp.set(np.eye(4), -(c + 0.1), float(np.dot(c + 0.1, c + 0.1)),
+           qp.data["G"], qp.data["h"])
+    rec = solve(qp)
+    np.testing.assert_allclose(qp.solution, np.clip(c + 0.1, lo, hi), atol=1e-12)
+
+
+def test_screening_reports_an_infeasible_subset_as_infeasible():
+    # lo > hi on one row: no u meets it, whatever the other rows; DAQP's infeasible flag
+    qp = _box_qp(np.zeros(3), np.array([-1.0, 2.0, -1.0]), np.array([1.0, 1.0, 1.0]))
+    rec = DirectDAQP()(qp)
+    assert rec.status == 2  # SolveStatus.INFEASIBLE
 
 
 # --- the switch ---------------------------------------------------------------------------
@@ -168,13 +217,47 @@ def test_a_key_that_contradicts_the_preset_is_an_error_naming_it(key, value):
 
 
 def test_the_preset_without_daqp_names_the_key_and_the_install(monkeypatch):
-    import auvctl.controller.solve
+    import sys
 
-    monkeypatch.setattr(auvctl.controller.solve, "qp_solvers", lambda: ("CLARABEL", "OSQP"))
-    result = invoke("validate", "case1_spiral", "--fast")
+    from auvctl.controller.direct import _rejected_daqp_options
+
+    monkeypatch.setitem(sys.modules, "daqp", None)  # `import daqp` raises ImportError
+    _rejected_daqp_options.cache_clear()
+    try:
+        result = invoke("validate", "case1_spiral", "--fast")
+    finally:
+        _rejected_daqp_options.cache_clear()
     no_traceback(result)
     assert result.exit_code == 2
     assert "solver.preset:" in result.output and 'pip install "auvctl[solvers]"' in result.output
+
+
+def test_an_option_daqp_rejects_is_an_error_naming_solver_options():
+    # the direct interface asks DAQP itself (CVXPY is not loaded on this path)
+    result = invoke("validate", "case1_spiral", "--fast", "--set",
+                    "solver.options.no_such_setting=1")
+    no_traceback(result)
+    assert result.exit_code == 2
+    assert "solver.options:" in result.output and "no_such_setting" in result.output
+    assert invoke("validate", "case1_spiral", "--fast", "--set",
+                  "solver.options.iter_limit=500").exit_code == 0
+
+
+def test_a_fast_run_never_imports_cvxpy():
+    # the condensed QPs' numbers are numpy's and DAQP is called directly: CVXPY (~0.7 s of
+    # imports) stays unloaded unless a QP is solved through it
+    code = (
+        "import sys\n"
+        "from auvctl.run import run_scenario\n"
+        "from auvctl.scenario import load_scenario\n"
+        "res = run_scenario(load_scenario('case1_spiral', ['solver.preset=\"fast\"',"
+        " 'simulation.duration=3']))\n"
+        "assert res.complete and res.fallback_steps() == 0\n"
+        "print(sorted(m for m in ('cvxpy', 'clarabel', 'daqp') if m in sys.modules))\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "['daqp']"
 
 
 def test_simulate_fast_plans_within_1e_3_of_tau_max_of_the_default_path(logs):
@@ -325,13 +408,23 @@ def test_the_fast_controller_switches_to_the_kernels_after_its_first_steps():
     from auvctl.controller import build_controller
     from auvctl.run import build_run
 
-    loaded = load_scenario("case1_spiral", ["solver.preset=\"fast\""])
+    # a short run (fewer steps than KERNELS_AFTER) starts on numpy...
+    loaded = load_scenario("case1_spiral", ["solver.preset=\"fast\"",
+                                            "simulation.duration=5"])
     parts = build_run(loaded)
     c = build_controller(loaded.scenario, parts.vehicle, parts.reference)
+    assert c.kernels_after == KERNELS_AFTER and c.mpc.pred.kernel is None
     c.kernels_after = 2
     x = np.r_[loaded.scenario.initial.eta, loaded.scenario.initial.nu]
     tau = np.zeros(6)
     for k in range(3):
         tau = c.step(k, k * TS, x, x, tau).tau
         assert (c.mpc.pred.kernel is None) == (k < 2)  # steps 0, 1 on numpy
+    assert c.mpc.pred.kernel is not None and c._rollout_kernel is not None
+    # ...a run that reaches it has them from its first step, loaded before it (so that
+    # the load is not a step's time)
+    long = load_scenario("case1_spiral", ["solver.preset=\"fast\"",
+                                          f"simulation.duration={KERNELS_AFTER * TS}"])
+    c = build_controller(long.scenario, parts.vehicle, parts.reference)
+    assert c.kernels_after == 0
     assert c.mpc.pred.kernel is not None and c._rollout_kernel is not None

@@ -26,10 +26,17 @@ def test_the_core_does_not_import_the_solver_stack():
 
 
 def test_the_controllers_load_on_first_use():
-    loaded = _loaded_after("import auvctl.controller as c\n"
-                           "assert 'cvxpy' not in __import__('sys').modules\n"
-                           "from auvctl.controller import build_controller, VelocityFormMPC\n"
-                           "assert build_controller.__module__ == 'auvctl.controller.factory'\n"
-                           "assert VelocityFormMPC.__module__ == "
-                           "'auvctl.controller.velocity_mpc'")
+    # the names resolve lazily; the controllers' modules are numpy, and CVXPY loads with
+    # the first CVXPY solver (the default controller's), not before
+    loaded = _loaded_after(
+        "import sys\n"
+        "import auvctl.controller as c\n"
+        "assert 'cvxpy' not in sys.modules\n"
+        "from auvctl.controller import build_controller, VelocityFormMPC\n"
+        "assert build_controller.__module__ == 'auvctl.controller.factory'\n"
+        "assert VelocityFormMPC.__module__ == 'auvctl.controller.velocity_mpc'\n"
+        "assert 'cvxpy' not in sys.modules\n"
+        "from auvctl.run import build_run\n"
+        "from auvctl.scenario import load_scenario\n"
+        "build_run(load_scenario('case1_spiral'))\n")
     assert "cvxpy" in loaded

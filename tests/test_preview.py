@@ -15,12 +15,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from auvctl.controller.base import SolveStatus
+from auvctl.controller.base import ConstraintSet, SolveStatus
 from auvctl.controller.condensed import CondensedGovernor, CondensedMPC
+from auvctl.controller.direct import DirectDAQP
 from auvctl.controller.lpv import StageSchedule, lpv_model, predicted_schedule
-from auvctl.controller.solve import CvxpySolve, DirectDAQP
+from auvctl.controller.solve import CvxpySolve
 from auvctl.controller.velocity_form import (
-    ConstraintSet,
     ReachableReferenceProblem,
     VelocityMPCProblem,
 )

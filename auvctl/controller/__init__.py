@@ -11,11 +11,17 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
-from auvctl.controller.base import Controller, ControlStep, Fallback, SolveRecord, SolveStatus
+from auvctl.controller.base import (
+    ConstraintSet,
+    Controller,
+    ControlStep,
+    Fallback,
+    SolveRecord,
+    SolveStatus,
+)
 
 if TYPE_CHECKING:
     from auvctl.controller.factory import build_controller, constraint_set, weights
-    from auvctl.controller.velocity_form import ConstraintSet
     from auvctl.controller.velocity_mpc import MPCWeights, VelocityFormMPC
 
 # name -> module that defines it; these import CVXPY, so they load when first asked for
@@ -23,7 +29,6 @@ _LAZY = {
     "build_controller": "auvctl.controller.factory",
     "constraint_set": "auvctl.controller.factory",
     "weights": "auvctl.controller.factory",
-    "ConstraintSet": "auvctl.controller.velocity_form",
     "MPCWeights": "auvctl.controller.velocity_mpc",
     "VelocityFormMPC": "auvctl.controller.velocity_mpc",
 }

@@ -10,6 +10,41 @@ import numpy as np
 
 from auvctl.kinematics import Array
 
+#: what bad numbers in a QP's data raise (a factorisation of the model of a diverging
+#: plant, say): counted as a failed solve, never a crash. A CVXPY solve adds CVXPY's
+#: ``SolverError`` (`auvctl.controller.solve.NUMERICAL_ERRORS`).
+DATA_ERRORS = (np.linalg.LinAlgError, ArithmeticError)
+
+
+@dataclass(frozen=True)
+class ConstraintSet:
+    """Bounds shared by every QP (paper eqs. (8), (14); SPEC §5).
+
+    Attributes
+    ----------
+    tau_max : (6,) array
+        N, N m.
+    velocity_max : (3,) array
+        Bounds on ``|u|, |v|, |w|``, m/s.
+    theta_max : float
+        Bound on ``|theta|``, rad.
+    box_lo, box_hi : (3,) arrays
+        Workspace box for ``r_xyz`` (m); infinite where unbounded.
+    """
+
+    tau_max: Array
+    velocity_max: Array
+    theta_max: float
+    box_lo: Array
+    box_hi: Array
+
+    def tightened(self, margin: float) -> ConstraintSet:
+        """The same set with input, velocity and pitch bounds shrunk by ``margin`` (a
+        fraction); the workspace box is kept."""
+        f = 1.0 - margin
+        return ConstraintSet(self.tau_max * f, self.velocity_max * f, self.theta_max * f,
+                             self.box_lo, self.box_hi)
+
 
 class SolveStatus(IntEnum):
     """Outcome of one QP solve, as stored in the logs (``/solver/<qp>/status``)."""

@@ -13,13 +13,14 @@ import cvxpy as cp
 import numpy as np
 
 from auvctl.controller.base import (
+    ConstraintSet,
     ControlStep,
     Fallback,
     clip_input,
 )
 from auvctl.controller.lpv import BOUND_TOL, LPVModel, free_response, lpv_model
 from auvctl.controller.solve import CvxpySolve, set_parameter
-from auvctl.controller.velocity_form import ConstraintSet, _sqrt_weight
+from auvctl.controller.velocity_form import _sqrt_weight
 from auvctl.controller.velocity_mpc import MPCWeights, PlanMemory, checked_answer, select_Q
 from auvctl.kinematics import Array
 from auvctl.reference import Reference

@@ -13,19 +13,24 @@ so every predicted state is ``f + Gamma u`` with ``Gamma`` block-Toeplitz in
 
 which CVXPY compiles once (``W, w, G, h, E, e`` are parameters, DPP) and which suits dense
 active-set solvers (DAQP) as well as Clarabel. The numbers in the matrices are computed in
-numpy each step. The problems are the same as those of `auvctl.controller.velocity_form`;
-the test suite checks that both formulations give the same plans.
+numpy each step; the CVXPY problem is built (and CVXPY imported) on first use only, so the
+direct DAQP path (`auvctl.controller.direct`) never loads CVXPY. The problems are the same
+as those of `auvctl.controller.velocity_form`; the test suite checks that both formulations
+give the same plans.
 """
 
 from __future__ import annotations
 
-import cvxpy as cp
+from typing import TYPE_CHECKING, Any
+
 import numpy as np
 
+from auvctl.controller.base import ConstraintSet
 from auvctl.controller.lpv import LPVModel, StageSchedule
-from auvctl.controller.solve import set_parameter
-from auvctl.controller.velocity_form import ConstraintSet
 from auvctl.kinematics import Array
+
+if TYPE_CHECKING:
+    import cvxpy as cp
 
 
 def _chol_upper(H: Array) -> Array:
@@ -169,25 +174,46 @@ class CondensedPrediction:
         return G3.reshape(-1, G.shape[1]), np.ravel(f2)
 
 
-class _DenseProblem(cp.Problem):
-    """A CVXPY problem whose parameters are written from `DenseQP`'s numpy data just before
-    a CVXPY solve, so that a direct solver (`auvctl.controller.solve.DirectDAQP`) never
-    pays for them."""
+def _dense_problem(qp: DenseQP) -> cp.Problem:
+    """``qp`` as a CVXPY problem (built on first use, `DenseQP.problem`): its parameters
+    are written from ``qp``'s numpy data just before a CVXPY solve, so that a direct
+    solver never pays for them."""
+    import cvxpy as cp
 
-    dense_qp: DenseQP
+    class _DenseProblem(cp.Problem):
+        dense_qp: DenseQP
 
-    def prepare_solve(self) -> None:
-        """Write the Parameters before a solve (`auvctl.controller.solve.CvxpySolve`
-        calls it when it solves the compiled program without ``solve``)."""
-        self.dense_qp.load_parameters()
+        def prepare_solve(self) -> None:
+            """Write the Parameters before a solve (`auvctl.controller.solve.CvxpySolve`
+            calls it when it solves the compiled program without ``solve``)."""
+            self.dense_qp.load_parameters()
 
-    def solve(self, *args, **kwargs):
-        self.prepare_solve()
-        return super().solve(*args, **kwargs)
+        def solve(self, *args, **kwargs):
+            self.prepare_solve()
+            return super().solve(*args, **kwargs)
+
+    n, m_ineq, m_eq = qp.n, qp.m_ineq, qp.m_eq
+    qp.u = cp.Variable(n, name="u")
+    qp.W = cp.Parameter((n, n), name="W")
+    qp.w = cp.Parameter(n, name="w")
+    qp.G = cp.Parameter((m_ineq, n), name="G")
+    qp.h = cp.Parameter(m_ineq, name="h")
+    cons = [qp.G @ qp.u <= qp.h]
+    if m_eq:
+        qp.E = cp.Parameter((m_eq, n), name="E")
+        qp.e = cp.Parameter(m_eq, name="e")
+        cons.append(qp.E @ qp.u == qp.e)
+    problem = _DenseProblem(cp.Minimize(cp.sum_squares(qp.W @ qp.u + qp.w)), cons)
+    # the direct dense solvers (`auvctl.controller.direct.DirectDAQP`) find the data here
+    problem.dense_qp = qp
+    return problem
 
 
 class DenseQP:
     """``min ||W u + w||^2  s.t.  G u <= h,  E u = e``, compiled once in CVXPY.
+
+    The numpy data (`set`) are the QP; the CVXPY problem (`problem`, `variables`) is built
+    from them when first asked for.
 
     Parameters
     ----------
@@ -199,21 +225,7 @@ class DenseQP:
 
     def __init__(self, n: int, m_ineq: int, m_eq: int):
         self.n, self.m_ineq, self.m_eq = n, m_ineq, m_eq
-        self.u = cp.Variable(n, name="u")
-        self.W = cp.Parameter((n, n), name="W")
-        self.w = cp.Parameter(n, name="w")
-        self.G = cp.Parameter((m_ineq, n), name="G")
-        self.h = cp.Parameter(m_ineq, name="h")
-        cons = [self.G @ self.u <= self.h]
-        if m_eq:
-            self.E = cp.Parameter((m_eq, n), name="E")
-            self.e = cp.Parameter(m_eq, name="e")
-            cons.append(self.E @ self.u == self.e)
-        self.problem = _DenseProblem(cp.Minimize(cp.sum_squares(self.W @ self.u + self.w)),
-                                     cons)
-        # the direct dense solvers (`auvctl.controller.solve.DirectDAQP`) find the data here
-        self.problem.dense_qp = self
-        self.variables = [self.u]
+        self._problem: Any = None
         self.data: dict[str, Array] = {}
         #: (upper, lower) row blocks of G with G[lower] = -G[upper]: two-sided rows
         self.pairs: list[tuple[slice, slice]] = []
@@ -222,6 +234,18 @@ class DenseQP:
         self.direct_solution: Array | None = None
         #: a direct solver's state between steps (e.g. its last active set)
         self.workspace: dict = {}
+
+    @property
+    def problem(self) -> cp.Problem:
+        """The QP as a DPP CVXPY problem in the parameters ``W, w, G, h, E, e``."""
+        if self._problem is None:
+            self._problem = _dense_problem(self)
+            self._loaded = False
+        return self._problem
+
+    @property
+    def variables(self) -> list[cp.Variable]:
+        return [self.problem.dense_qp.u]
 
     def set(self, Hq: Array, g: Array, c: float, G: Array, h: Array,
             E: Array | None = None, e: Array | None = None) -> None:
@@ -237,8 +261,10 @@ class DenseQP:
     def load_parameters(self) -> None:
         """Write the data into CVXPY's parameters: ``||W u + w||^2`` with ``W^T W = Hq`` (a
         quadratic form with a parameter matrix is not DPP)."""
-        if self._loaded:
+        if self._loaded or self._problem is None:
             return
+        from auvctl.controller.solve import set_parameter
+
         d = self.data
         W = _chol_upper(d["Hq"])
         w = np.linalg.solve(W.T, d["g"])
@@ -254,7 +280,7 @@ class DenseQP:
         """The decision vector of the last solve (direct or through CVXPY)."""
         if self.direct_solution is not None:
             return self.direct_solution
-        return np.asarray(self.u.value, dtype=float)
+        return np.asarray(self.problem.dense_qp.u.value, dtype=float)
 
     def value(self, u: Array) -> float:
         """The objective ``u^T Hq u + 2 g^T u + c`` at ``u``."""
@@ -274,7 +300,6 @@ class _CondensedBase:
                                                                       limits.tau_max)
         n_ineq = 2 * 6 * Nu + 2 * 3 * N + 2 * N + n_extra_ineq
         self.qp = DenseQP(6 * Nu, n_ineq, n_eq)
-        self.problem = self.qp.problem
         self.tau_scale_t = np.tile(self.pred.tau_scale, Nu)
         self.tau_bound_t = np.tile(limits.tau_max, Nu) / self.tau_scale_t
         self.vmax_t = np.tile(limits.velocity_max, N)
@@ -352,6 +377,11 @@ class _CondensedBase:
         p = self.pred
         dx = p.DX_free + (p.Gdx @ self.qp.solution).reshape(self.N, 12)
         return dx[:, 6:]
+
+    @property
+    def problem(self) -> cp.Problem:
+        """The QP as a CVXPY problem (built on first use, `DenseQP.problem`)."""
+        return self.qp.problem
 
     @property
     def variables(self) -> list[cp.Variable]:
@@ -463,7 +493,6 @@ class CondensedWorkspaceRecovery(CondensedGovernor):
         pairs = self.qp.pairs  # the shared rows keep their order (and their pairs)
         self.qp = DenseQP(n + 3, self.qp.m_ineq + 3, self.qp.m_eq)
         self.qp.pairs = pairs
-        self.problem = self.qp.problem
 
     def update(self, model: LPVModel, x: Array, x_prev: Array, tau_prev: Array,
                y_d: Array) -> None:

@@ -4,10 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from auvctl.controller.base import Controller
-from auvctl.controller.solve import CvxpySolve, DirectDAQP
-from auvctl.controller.velocity_form import ConstraintSet
-from auvctl.controller.velocity_mpc import MPCWeights, VelocityFormMPC
+from auvctl.controller.base import ConstraintSet, Controller
+from auvctl.controller.velocity_mpc import KERNELS_AFTER, MPCWeights, VelocityFormMPC
 from auvctl.reference import Reference
 from auvctl.scenario import Scenario, weight_matrix, workspace_bounds
 from auvctl.vehicle import Vehicle
@@ -36,12 +34,13 @@ def weights(s: Scenario) -> MPCWeights:
 def build_controller(s: Scenario, vehicle: Vehicle, reference: Reference) -> Controller:
     """The controller a scenario asks for (``controller.type``).
 
-    The solver settings are not probed here: `auvctl.controller.solve.check_solver` does
+    The solver settings are not probed here: `auvctl.controller.factory.check_solver` does
     that (`auvctl.run.build_run` calls it).
     """
     c = s.controller
     if c.type == "baseline":
         from auvctl.controller.baseline import BaselineMPC
+        from auvctl.controller.solve import CvxpySolve
 
         # the baseline has one formulation, its positional QP through CVXPY; the fast preset
         # (DAQP on the proposed controller's condensed QPs) does not apply to it, so it
@@ -53,8 +52,12 @@ def build_controller(s: Scenario, vehicle: Vehicle, reference: Reference) -> Con
         return BaselineMPC(vehicle, reference, s.simulation.Ts, c.N, c.Nu, weights(s),
                            constraint_set(s), solve)
     if s.solver.interface == "direct":
+        from auvctl.controller.direct import DirectDAQP  # no CVXPY on this path
+
         solve = DirectDAQP(s.solver.options)
     else:
+        from auvctl.controller.solve import CvxpySolve
+
         solve = CvxpySolve(s.solver.name, s.solver.options)
     return VelocityFormMPC(vehicle, reference, s.simulation.Ts, c.N, c.Nu, weights(s),
                            constraint_set(s), solve, governor_margin=s.solver.governor_margin,
@@ -62,4 +65,28 @@ def build_controller(s: Scenario, vehicle: Vehicle, reference: Reference) -> Con
                            skip_governor=s.solver.skip_governor, preview=c.preview,
                            scheduling=c.scheduling,
                            scheduling_iterations=c.scheduling_iterations,
-                           kernels=s.solver.interface == "direct")
+                           kernels=s.solver.interface == "direct",
+                           # a run long enough to reach the kernels takes them from the start
+                           kernels_after=(0 if s.simulation.steps >= KERNELS_AFTER
+                                          else KERNELS_AFTER))
+
+
+def check_solver(s: Scenario, source: str) -> None:
+    """Refuse, before a run starts, solver settings that would fail on every step: DAQP
+    for the direct interface (`auvctl.controller.direct.check_daqp`, without CVXPY), else
+    the CVXPY solver and its options (`auvctl.controller.solve.check_solver`).
+
+    Raises
+    ------
+    InputError
+        Naming the ``solver`` key at fault.
+    """
+    if s.solver.interface == "direct":
+        from auvctl.controller.direct import check_daqp
+
+        if s.controller.type != "baseline":
+            check_daqp(s, source)
+        return  # the baseline stays on the default solver under the preset
+    from auvctl.controller.solve import check_solver as check_cvxpy_solver
+
+    check_cvxpy_solver(s, source)

@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Any
 import cvxpy as cp
 import numpy as np
 
-from auvctl.controller.base import USABLE, SolveRecord, SolveStatus
+from auvctl.controller.base import DATA_ERRORS, USABLE, SolveRecord, SolveStatus
 from auvctl.errors import InputError, Problem
 from auvctl.kinematics import Array
 
@@ -19,7 +19,7 @@ if TYPE_CHECKING:
 
 #: what a failing solve raises: CVXPY's `SolverError` (CVXPY turns a solver's own failure,
 #: Clarabel's included, into it) and numpy's numerical errors. Everything else is a bug.
-NUMERICAL_ERRORS = (cp.error.SolverError, np.linalg.LinAlgError, ArithmeticError)
+NUMERICAL_ERRORS = (cp.error.SolverError, *DATA_ERRORS)
 
 _STATUS = {
     cp.OPTIMAL: SolveStatus.OPTIMAL,
@@ -290,122 +290,6 @@ def _options_key(opts: dict[str, Any]) -> tuple | None:
     except TypeError:
         return None
     return key
-
-
-class DirectDAQP:
-    """Solve the condensed QPs (`auvctl.controller.condensed.DenseQP`) with DAQP directly,
-    without CVXPY's per-solve overhead: the fastest option, for users who need it.
-
-    Each QP keeps its constraint arrays (written in place: the shapes are fixed) and the
-    active set of its last solve, which starts the next one (DAQP's ``sense`` flag 1): the
-    QPs of consecutive steps are close, so most constraints that were active stay active.
-
-    Parameters
-    ----------
-    options : dict
-        DAQP settings (``primal_tol``, ``iter_limit``, ...).
-    warm_start : bool
-        Start each solve from the previous solve's active set.
-    """
-
-    solver = "DAQP"
-    #: DAQP's sense flags: an inequality, active at the start, at its lower bound, an
-    #: equality
-    _INEQ, _ACTIVE, _LOWER, _EQ = 0, 1, 2, 5
-
-    def __init__(self, options: dict[str, Any] | None = None, warm_start: bool = True):
-        import daqp  # optional dependency: `pip install "auvctl[solvers]"`
-
-        self._daqp = daqp
-        self.options = dict(options or {})
-        self.warm_start = warm_start
-
-    def _arrays(self, qp) -> dict[str, Any]:
-        """The QP's DAQP arrays (allocated on the first solve), with this step's data.
-
-        ``G u <= h`` rows that come in pairs ``a u <= b``, ``-a u <= c`` (`DenseQP.pairs`)
-        become one row ``-c <= a u <= b``: half the rows for DAQP to set up.
-        """
-        d, ws = qp.data, qp.workspace
-        G, h = d["G"], d["h"]
-        m_e = 0 if d["E"] is None else len(d["e"])
-        if ws.get("shape") != (G.shape, m_e):
-            ws.clear()
-            ws["shape"] = (G.shape, m_e)
-            used = np.zeros(len(h), dtype=bool)
-            for up, lo in qp.pairs:
-                used[up] = used[lo] = True
-            ws["upper_rows"] = [up for up, _ in qp.pairs]
-            ws["lower_rows"] = [lo for _, lo in qp.pairs]
-            ws["single_rows"] = np.flatnonzero(~used)
-            m_two = sum(up.stop - up.start for up, _ in qp.pairs)
-            m_i = m_two + len(ws["single_rows"])
-            ws["m_two"], ws["m_i"] = m_two, m_i
-            ws["A"] = np.empty((m_i + m_e, qp.n))
-            ws["upper"] = np.empty(m_i + m_e)
-            ws["lower"] = np.full(m_i + m_e, -1e30)
-            ws["sense"] = np.zeros(m_i + m_e, dtype=np.int32)
-            ws["sense"][m_i:] = self._EQ
-            ws["warm"] = np.zeros(m_i, dtype=np.int32)
-        A, upper, lower = ws["A"], ws["upper"], ws["lower"]
-        r = 0
-        for up, lo in zip(ws["upper_rows"], ws["lower_rows"], strict=True):
-            n = up.stop - up.start
-            A[r:r + n] = G[up]
-            upper[r:r + n] = h[up]
-            np.negative(h[lo], out=lower[r:r + n])
-            r += n
-        single, m_i = ws["single_rows"], ws["m_i"]
-        A[r:m_i] = G[single]
-        upper[r:m_i] = h[single]
-        if m_e:
-            A[m_i:] = d["E"]
-            upper[m_i:] = d["e"]
-            lower[m_i:] = d["e"]
-        ws["sense"][:m_i] = ws["warm"] if self.warm_start else self._INEQ
-        return ws
-
-    def __call__(self, problem: cp.Problem, variables: list[cp.Variable],
-                 options: dict[str, Any] | None = None) -> SolveRecord:
-        """Solve ``problem``'s condensed QP; ``options``: DAQP settings merged over
-        `options` for this call only (as `CvxpySolve`)."""
-        t0 = time.perf_counter()
-        qp = getattr(problem, "dense_qp", None)
-        if qp is None:
-            raise TypeError("DirectDAQP solves the condensed formulation only")
-        d = qp.data
-        try:
-            ws = self._arrays(qp)
-            u, fval, exitflag, info = self._daqp.solve(
-                2.0 * d["Hq"], 2.0 * d["g"], ws["A"], ws["upper"], ws["lower"], ws["sense"],
-                **(self.options if options is None else {**self.options, **options}))
-        except NUMERICAL_ERRORS as exc:  # DAQP reports its failures as exit flags
-            return SolveRecord(status=SolveStatus.ERROR, time=time.perf_counter() - t0,
-                               message=f"{type(exc).__name__}: {exc}")
-        elapsed = time.perf_counter() - t0
-        # DAQP's exit flags: 1 optimal, 2 soft optimal; <= 0 infeasible, limits, errors
-        message = ""
-        if exitflag >= 1 and np.all(np.isfinite(u)):
-            qp.direct_solution = u
-            status = SolveStatus.OPTIMAL
-            # DAQP's 1/2 u^T (2 Hq) u + (2 g)^T u is the objective without its constant
-            objective = float(fval) + float(d["c"])
-            lam = info.get("lam") if isinstance(info, dict) else None
-            if lam is not None:
-                # DAQP's duals: > 0 at the upper bound, < 0 at the lower one (flag 2)
-                lam = np.asarray(lam)[:ws["m_i"]]
-                warm = ws["warm"]
-                warm[:] = self._INEQ
-                warm[lam > 0] = self._ACTIVE
-                warm[lam < 0] = self._ACTIVE | self._LOWER
-        else:
-            status = SolveStatus.INFEASIBLE if exitflag == -1 else SolveStatus.ERROR
-            objective = float("nan")
-            message = f"DAQP exit flag {exitflag}" + ("" if exitflag < 1 else ", non-finite answer")
-            ws["warm"][:] = self._INEQ  # start the next solve cold
-        iters = int(info.get("iterations", -1)) if isinstance(info, dict) else -1
-        return SolveRecord(status=status, time=elapsed, iterations=iters, objective=objective,
-                           message=message)
 
 
 class _ClarabelProgram:

@@ -15,44 +15,13 @@ keeps every constraint row short (stage-wise sparse) for the solver.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import cvxpy as cp
 import numpy as np
 
+from auvctl.controller.base import ConstraintSet
 from auvctl.controller.lpv import LPVModel, StageSchedule, free_response
 from auvctl.controller.solve import set_parameter
 from auvctl.kinematics import Array
-
-
-@dataclass(frozen=True)
-class ConstraintSet:
-    """Bounds shared by every QP (paper eqs. (8), (14); SPEC §5).
-
-    Attributes
-    ----------
-    tau_max : (6,) array
-        N, N m.
-    velocity_max : (3,) array
-        Bounds on ``|u|, |v|, |w|``, m/s.
-    theta_max : float
-        Bound on ``|theta|``, rad.
-    box_lo, box_hi : (3,) arrays
-        Workspace box for ``r_xyz`` (m); infinite where unbounded.
-    """
-
-    tau_max: Array
-    velocity_max: Array
-    theta_max: float
-    box_lo: Array
-    box_hi: Array
-
-    def tightened(self, margin: float) -> ConstraintSet:
-        """The same set with input, velocity and pitch bounds shrunk by ``margin`` (a
-        fraction); the workspace box is kept."""
-        f = 1.0 - margin
-        return ConstraintSet(self.tau_max * f, self.velocity_max * f, self.theta_max * f,
-                             self.box_lo, self.box_hi)
 
 
 class VelocityFormPrediction:

@@ -19,12 +19,14 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from auvctl.controller.base import (
+    DATA_ERRORS,
     USABLE,
+    ConstraintSet,
     ControlStep,
     Fallback,
     SolveRecord,
@@ -44,16 +46,13 @@ from auvctl.controller.lpv import (
     lpv_model,
     predicted_schedule,
 )
-from auvctl.controller.solve import NUMERICAL_ERRORS, CvxpySolve
-from auvctl.controller.velocity_form import (
-    ConstraintSet,
-    ReachableReferenceProblem,
-    VelocityMPCProblem,
-    WorkspaceRecoveryProblem,
-)
 from auvctl.kinematics import Array
 from auvctl.reference import Reference
 from auvctl.vehicle import Vehicle
+
+if TYPE_CHECKING:
+    from auvctl.controller.direct import DirectDAQP
+    from auvctl.controller.solve import CvxpySolve
 
 
 @dataclass(frozen=True)
@@ -92,7 +91,8 @@ def select_Q(y_d: Array, y_d_prev: Array, weights: MPCWeights) -> tuple[Array, b
 
 
 #: steps on numpy before the compiled kernels take over (``kernels``): a short run never
-#: pays for importing numba and loading the kernels (as the plant's `COMPILE_AFTER`)
+#: pays for importing numba and loading the kernels (as the plant's `COMPILE_AFTER`); a
+#: scenario run that reaches it takes them from the start (`build_controller`)
 KERNELS_AFTER = 250
 
 #: Settings of the one more accurate re-solve of a QP whose "almost solved" answer failed
@@ -275,7 +275,7 @@ class VelocityFormMPC:
         Nu: int,
         weights: MPCWeights,
         limits: ConstraintSet,
-        solve: CvxpySolve | None = None,
+        solve: CvxpySolve | DirectDAQP | None = None,
         governor_margin: float = 0.01,
         formulation: str = "sparse",
         skip_governor: bool = True,
@@ -288,7 +288,11 @@ class VelocityFormMPC:
         self.vehicle, self.reference, self.Ts = vehicle, reference, float(Ts)
         self.N, self.Nu, self.weights, self.limits = N, Nu, weights, limits
         self.horizon = N
-        self.solve = solve if solve is not None else CvxpySolve()
+        if solve is None:
+            from auvctl.controller.solve import CvxpySolve
+
+            solve = CvxpySolve()
+        self.solve = solve
         Bnu = Ts * vehicle.M_inv
         self.gov_limits = gov_limits = limits.tightened(governor_margin)
         boxed = bool(np.any(np.isfinite(limits.box_lo)) or np.any(np.isfinite(limits.box_hi)))
@@ -304,16 +308,21 @@ class VelocityFormMPC:
             self.mpc = CondensedMPC(N, Nu, Bnu, limits, weights.Q1, weights.Q2, weights.R,
                                     pred=pred)
             recovery = CondensedWorkspaceRecovery
-        elif formulation == "sparse" and (preview or scheduled):
-            self.governor = ReachableReferenceProblem(N, Nu, Bnu, gov_limits, weights.P,
-                                                      scheduled=scheduled)
-            self.mpc = VelocityMPCProblem(N, Nu, Bnu, limits, weights.Q1, weights.Q2,
-                                          weights.R, preview=preview, scheduled=scheduled)
-            recovery = WorkspaceRecoveryProblem
         elif formulation == "sparse":
-            self.governor = ReachableReferenceProblem(N, Nu, Bnu, gov_limits, weights.P)
+            # the CVXPY problems: they load CVXPY (the condensed ones only if solved by it)
+            from auvctl.controller.velocity_form import (
+                ReachableReferenceProblem,
+                VelocityMPCProblem,
+                WorkspaceRecoveryProblem,
+            )
+
+            # the stage-wise forms only when preview or predicted scheduling need them
+            staged = ({"scheduled": scheduled}, {"preview": preview, "scheduled": scheduled}
+                      ) if (preview or scheduled) else ({}, {})
+            self.governor = ReachableReferenceProblem(N, Nu, Bnu, gov_limits, weights.P,
+                                                      **staged[0])
             self.mpc = VelocityMPCProblem(N, Nu, Bnu, limits, weights.Q1, weights.Q2,
-                                          weights.R)
+                                          weights.R, **staged[1])
             recovery = WorkspaceRecoveryProblem
         else:
             raise ValueError(f"unknown formulation {formulation!r}")
@@ -325,6 +334,8 @@ class VelocityFormMPC:
         self._kernels_pending = kernels and formulation == "condensed"
         self.kernels_after = int(kernels_after)
         self._steps = 0
+        if self._kernels_pending and self.kernels_after <= 0:
+            self._load_kernels()  # now, so that their load is not counted as a step's time
         self.memory = PlanMemory(Nu)
         self.r_prev: Array | None = None
         self.skip_governor = skip_governor
@@ -386,9 +397,17 @@ class VelocityFormMPC:
         and raises."""
         try:
             qp.update(*data, **kw)
-        except NUMERICAL_ERRORS as exc:
+        except DATA_ERRORS as exc:
             return SolveRecord(status=SolveStatus.ERROR, message=f"{type(exc).__name__}: {exc}")
-        return self.solve(qp.problem, qp.variables)
+        return self.solve(*self._solve_args(qp))
+
+    def _solve_args(self, qp) -> tuple:
+        """What ``self.solve`` takes for ``qp``: a direct solver the condensed QP itself (its
+        CVXPY problem is then never built), any other the CVXPY problem and variables."""
+        dense = getattr(qp, "qp", None)
+        if dense is not None and getattr(self.solve, "takes_dense_qp", False):
+            return dense, None
+        return qp.problem, qp.variables
 
     def _checked(self, rec: SolveRecord, qp, r: Callable[[], Array], limits: ConstraintSet,
                  data: tuple, schedule: StageSchedule | None = None) -> bool:
@@ -398,7 +417,7 @@ class VelocityFormMPC:
         the terminal reference of the answer the QP holds (the governor's is its own)."""
         model, x, x_prev, tau_prev = data
         return checked_answer(
-            self.solve, qp.problem, qp.variables, rec,
+            self.solve, *self._solve_args(qp), rec,
             lambda: self._check_plan(model, x, x_prev, tau_prev, qp.plan(), limits, r(),
                                      schedule))
 

@@ -1,0 +1,244 @@
+"""DAQP on the condensed QPs, called directly: the fast path (``solver.interface =
+"direct"``, the ``fast`` preset).
+
+Nothing here imports CVXPY: the condensed QPs' numbers are computed in numpy
+(`auvctl.controller.condensed`), so a fast run never loads CVXPY unless some QP is solved
+through it.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from auvctl.controller.base import DATA_ERRORS, SolveRecord, SolveStatus
+from auvctl.controller.condensed import DenseQP
+from auvctl.errors import InputError, Problem
+from auvctl.kinematics import Array
+
+if TYPE_CHECKING:
+    from auvctl.scenario import Scenario
+
+
+class DirectDAQP:
+    """Solve the condensed QPs (`auvctl.controller.condensed.DenseQP`) with DAQP directly,
+    without CVXPY's per-solve overhead: the fastest option, for users who need it.
+
+    ``G u <= h`` rows that come in pairs ``a u <= b``, ``-a u <= c`` (`DenseQP.pairs`) are
+    one two-sided row ``-c <= a u <= b`` for DAQP: half the rows.
+
+    **Screening (exact).** DAQP's setup (the Cholesky factor ``R`` of the Hessian and
+    ``A R^-1`` for every row) costs far more than its iterations on these QPs (~0.5 us per
+    row, against tens of ns per iteration), and at an optimum only a few of the 128
+    two-sided rows are active. So each solve first takes the equalities and the rows that
+    were active at the last solve of this QP, then checks the answer against every row
+    (one product ``G u``); rows it violates by more than `SCREEN_TOL` (relative to the
+    row's bound) join the set and the QP is solved again, until no row is violated. The
+    answer is then the full QP's: it minimises a strictly convex cost over a superset of the
+    feasible set and lies in the feasible set. A reduced QP that is infeasible proves the
+    full one infeasible. Any other failure of a reduced solve is retried on all rows.
+
+    Each QP keeps the active set of its last solve, which starts the next one (DAQP's
+    ``sense`` flag 1): the QPs of consecutive steps are close, so most constraints that
+    were active stay active.
+
+    Parameters
+    ----------
+    options : dict
+        DAQP settings (``primal_tol``, ``iter_limit``, ...).
+    warm_start : bool
+        Start each solve from the previous solve's active set.
+    screen : bool
+        Solve on the screened rows (above); False: on all rows every time.
+    """
+
+    solver = "DAQP"
+    #: the controllers pass it the `DenseQP` itself, not its CVXPY problem
+    takes_dense_qp = True
+    #: DAQP's sense flags: an inequality, active at the start, at its lower bound, an
+    #: equality
+    _INEQ, _ACTIVE, _LOWER, _EQ = 0, 1, 2, 5
+    #: a row joins the screened set when the answer exceeds its bound by more than this
+    #: fraction of ``max(1, |bound|)``: 1e-3 of DAQP's default primal tolerance
+    SCREEN_TOL = 1e-9
+
+    def __init__(self, options: dict[str, Any] | None = None, warm_start: bool = True,
+                 screen: bool = True):
+        import daqp  # optional dependency: `pip install "auvctl[solvers]"`
+
+        self._daqp = daqp
+        self.options = dict(options or {})
+        self.warm_start = warm_start
+        self.screen = screen
+
+    @staticmethod
+    def _layout(qp) -> dict[str, Any]:
+        """The QP's two-sided row layout (built once per QP shape): for two-sided row
+        ``t``, the ``G`` rows of its upper and lower bound (``-1``: none), and for every
+        ``G`` row its two-sided row."""
+        d, ws = qp.data, qp.workspace
+        G = d["G"]
+        m_e = 0 if d["E"] is None else len(d["e"])
+        if ws.get("shape") == (G.shape, m_e):
+            return ws
+        ws.clear()
+        ws["shape"] = (G.shape, m_e)
+        used = np.zeros(len(G), dtype=bool)
+        upper, lower = [], []
+        for up, lo in qp.pairs:
+            used[up] = used[lo] = True
+            upper.append(np.arange(up.start, up.stop))
+            lower.append(np.arange(lo.start, lo.stop))
+        single = np.flatnonzero(~used)
+        upper.append(single)
+        lower.append(np.full(len(single), -1))
+        ws["up"], ws["lo"] = np.concatenate(upper), np.concatenate(lower)
+        m_i = len(ws["up"])
+        two_of = np.empty(len(G), dtype=np.intp)
+        two_of[ws["up"]] = np.arange(m_i)
+        has_lo = ws["lo"] >= 0
+        two_of[ws["lo"][has_lo]] = np.flatnonzero(has_lo)
+        ws["two_of"], ws["has_lo"], ws["m_i"], ws["m_e"] = two_of, has_lo, m_i, m_e
+        ws["lo_safe"] = np.where(has_lo, ws["lo"], 0)
+        # the last solve's active set: two-sided row -> sense flag (0: inactive)
+        ws["warm"] = np.zeros(m_i, dtype=np.int32)
+        return ws
+
+    def _arrays(self, qp, rows: Array) -> tuple[Array, Array, Array, Array]:
+        """DAQP's ``A``, upper and lower bounds and sense flags for two-sided ``rows``
+        followed by the equalities."""
+        d, ws = qp.data, qp.workspace
+        G, h = d["G"], d["h"]
+        up = ws["up"][rows]
+        m_e = ws["m_e"]
+        A = np.empty((len(rows) + m_e, qp.n))
+        np.take(G, up, axis=0, out=A[:len(rows)])
+        upper = np.empty(len(rows) + m_e)
+        lower = np.empty(len(rows) + m_e)
+        np.take(h, up, out=upper[:len(rows)])
+        lower[:len(rows)] = np.where(ws["has_lo"][rows], -h[ws["lo_safe"][rows]], -1e30)
+        sense = np.empty(len(rows) + m_e, dtype=np.int32)
+        sense[:len(rows)] = ws["warm"][rows] if self.warm_start else self._INEQ
+        if m_e:
+            A[len(rows):] = d["E"]
+            upper[len(rows):] = d["e"]
+            lower[len(rows):] = d["e"]
+            sense[len(rows):] = self._EQ
+        return A, upper, lower, sense
+
+    def _violated(self, qp, u: Array, rows: Array) -> Array:
+        """Two-sided rows outside ``rows`` whose bound ``u`` exceeds (see `SCREEN_TOL`)."""
+        d, ws = qp.data, qp.workspace
+        h = d["h"]
+        excess = d["G"] @ u - h
+        bad = np.flatnonzero(excess > self.SCREEN_TOL * np.maximum(1.0, np.abs(h)))
+        if not len(bad):
+            return bad
+        new = np.unique(ws["two_of"][bad])
+        return new[~np.isin(new, rows)]
+
+    def __call__(self, problem: DenseQP | Any, variables: Any = None,
+                 options: dict[str, Any] | None = None) -> SolveRecord:
+        """Solve a condensed QP: ``problem`` is the `DenseQP` itself (the controllers pass
+        it, so that its CVXPY problem is never built) or its CVXPY problem; ``variables``
+        is not used; ``options``: DAQP settings merged over `options` for this call only
+        (as `CvxpySolve`)."""
+        t0 = time.perf_counter()
+        qp = problem if isinstance(problem, DenseQP) else getattr(problem, "dense_qp", None)
+        if qp is None:
+            raise TypeError("DirectDAQP solves the condensed formulation only")
+        d = qp.data
+        settings = self.options if options is None else {**self.options, **options}
+        try:
+            ws = self._layout(qp)
+            everything = np.arange(ws["m_i"])
+            rows = np.flatnonzero(ws["warm"]) if self.screen else everything
+            H2, g2 = 2.0 * d["Hq"], 2.0 * d["g"]
+            iters = 0
+            while True:
+                A, upper, lower, sense = self._arrays(qp, rows)
+                u, fval, exitflag, info = self._daqp.solve(H2, g2, A, upper, lower, sense,
+                                                           **settings)
+                iters += int(info.get("iterations", 0)) if isinstance(info, dict) else 0
+                ok = exitflag >= 1 and np.all(np.isfinite(u))
+                if len(rows) == ws["m_i"] or (not ok and exitflag == -1):
+                    break  # all rows, or a subset already infeasible
+                if not ok:
+                    rows = everything  # a reduced solve that failed otherwise: all rows
+                    continue
+                new = self._violated(qp, u, rows)
+                if not len(new):
+                    break
+                rows = np.union1d(rows, new)
+        except DATA_ERRORS as exc:  # DAQP reports its failures as exit flags
+            return SolveRecord(status=SolveStatus.ERROR, time=time.perf_counter() - t0,
+                               message=f"{type(exc).__name__}: {exc}")
+        elapsed = time.perf_counter() - t0
+        # DAQP's exit flags: 1 optimal, 2 soft optimal; <= 0 infeasible, limits, errors
+        message = ""
+        warm = ws["warm"]
+        warm[:] = self._INEQ
+        if ok:
+            qp.direct_solution = u
+            status = SolveStatus.OPTIMAL
+            # DAQP's 1/2 u^T (2 Hq) u + (2 g)^T u is the objective without its constant
+            objective = float(fval) + float(d["c"])
+            lam = info.get("lam") if isinstance(info, dict) else None
+            if lam is not None:
+                # DAQP's duals: > 0 at the upper bound, < 0 at the lower one (flag 2)
+                lam = np.asarray(lam)[:len(rows)]
+                warm[rows[lam > 0]] = self._ACTIVE
+                warm[rows[lam < 0]] = self._ACTIVE | self._LOWER
+        else:
+            # the next solve starts cold
+            status = SolveStatus.INFEASIBLE if exitflag == -1 else SolveStatus.ERROR
+            objective = float("nan")
+            message = f"DAQP exit flag {exitflag}" + ("" if exitflag < 1 else ", non-finite answer")
+        return SolveRecord(status=status, time=elapsed, iterations=iters, objective=objective,
+                           message=message)
+
+
+@functools.lru_cache(maxsize=64)
+def _rejected_daqp_options(options: tuple[tuple[str, Any], ...]) -> str | None:
+    """Why DAQP cannot solve a two-variable QP with ``options`` (None: it can), or why
+    it cannot be imported."""
+    try:
+        import daqp
+    except ImportError:
+        return "daqp is not installed"
+    H, f = np.eye(2), -np.ones(2)
+    A = np.eye(2)
+    try:
+        _, _, flag, _ = daqp.solve(H, f, A, np.full(2, 0.5), np.full(2, -1e30),
+                                   np.zeros(2, dtype=np.int32), **dict(options))
+    except Exception as exc:  # a bad setting raises TypeError (unknown) or others
+        return str(exc).strip() or type(exc).__name__
+    return None if flag >= 1 else f"DAQP exit flag {flag} on a trivial QP"
+
+
+def check_daqp(s: Scenario, source: str) -> None:
+    """Refuse, before a run starts, a direct interface whose DAQP is missing or rejects
+    ``solver.options`` (the counterpart of `auvctl.controller.solve.check_solver`).
+
+    Raises
+    ------
+    InputError
+        Naming ``solver.preset`` (or ``solver.interface``) when DAQP is missing, else
+        ``solver.options``.
+    """
+    why = _rejected_daqp_options(())
+    if why is not None:
+        key, what = (("solver.preset", f"preset = {s.solver.preset!r}")
+                     if s.solver.preset is not None
+                     else ("solver.interface", 'interface = "direct"'))
+        raise InputError(source, [Problem(
+            key, f'{what} needs DAQP ({why}): pip install "auvctl[solvers]"')])
+    if s.solver.options:
+        why = _rejected_daqp_options(tuple(sorted(s.solver.options.items())))
+        if why is not None:
+            raise InputError(source, [Problem(
+                "solver.options", f"DAQP does not solve a trivial QP with these options: "
+                                  f"{why}")])
