@@ -414,11 +414,20 @@ def replay_controller(controller: Controller, replay: ReplayData, label: str = "
     n = replay.n
     names = tuple(controller.qp_names)
     problems = {}
+
+    def solved_as(qp: Any) -> Any:
+        """What the controller hands its solve function for ``qp`` (`solve_args`: the
+        condensed QP itself for a direct solver, else the CVXPY problem)."""
+        if qp is None:
+            return None
+        args = getattr(controller, "solve_args", None)
+        return args(qp)[0] if args is not None else getattr(qp, "problem", None)
+
     for name in names:
-        prob = getattr(getattr(controller, name, None), "problem", None)
+        prob = solved_as(getattr(controller, name, None))
         if prob is not None:
             problems[id(prob)] = name
-    recovery = getattr(getattr(controller, "recovery", None), "problem", None)
+    recovery = solved_as(getattr(controller, "recovery", None))
     if recovery is not None and "governor" in names:  # (20)'s second stage, timed with it
         problems[id(recovery)] = "governor"
     probe = None

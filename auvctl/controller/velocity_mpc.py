@@ -399,9 +399,9 @@ class VelocityFormMPC:
             qp.update(*data, **kw)
         except DATA_ERRORS as exc:
             return SolveRecord(status=SolveStatus.ERROR, message=f"{type(exc).__name__}: {exc}")
-        return self.solve(*self._solve_args(qp))
+        return self.solve(*self.solve_args(qp))
 
-    def _solve_args(self, qp) -> tuple:
+    def solve_args(self, qp) -> tuple:
         """What ``self.solve`` takes for ``qp``: a direct solver the condensed QP itself (its
         CVXPY problem is then never built), any other the CVXPY problem and variables."""
         dense = getattr(qp, "qp", None)
@@ -417,7 +417,7 @@ class VelocityFormMPC:
         the terminal reference of the answer the QP holds (the governor's is its own)."""
         model, x, x_prev, tau_prev = data
         return checked_answer(
-            self.solve, *self._solve_args(qp), rec,
+            self.solve, *self.solve_args(qp), rec,
             lambda: self._check_plan(model, x, x_prev, tau_prev, qp.plan(), limits, r(),
                                      schedule))
 
