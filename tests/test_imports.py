@@ -3,6 +3,7 @@ stack, and the controllers still load from ``auvctl.controller`` when asked for.
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 
@@ -40,3 +41,21 @@ def test_the_controllers_load_on_first_use():
         "from auvctl.scenario import load_scenario\n"
         "build_run(load_scenario('case1_spiral'))\n")
     assert "cvxpy" in loaded
+
+
+def test_the_command_line_sizes_blas_to_one_thread_before_numpy_loads():
+    # BLAS reads its thread count once, when numpy loads it: the command line module must
+    # not import numpy before `main` sets it; a user's own setting is kept
+    code = ("import os, sys\n"
+            "import auvctl.cli as cli\n"
+            "assert 'numpy' not in sys.modules\n"
+            "cli.one_blas_thread()\n"
+            "print(os.environ['OPENBLAS_NUM_THREADS'], os.environ['MKL_NUM_THREADS'])\n")
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OMP_NUM_THREADS")}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, env=env).stdout.split()
+    assert out == ["1", "1"]
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, env={**env, "OPENBLAS_NUM_THREADS": "2"}).stdout.split()
+    assert out == ["2", "1"]
