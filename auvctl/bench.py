@@ -625,6 +625,8 @@ def median_over_repeats(trees: Sequence[Any]) -> Any:
 
 #: intervals of a replay timed on the numpy paths (milliseconds each: a subset is enough)
 NUMPY_PLANT_INTERVALS = 200
+#: intervals of one writing of the plant timed in a row before the next (`plant_timing`)
+PLANT_BLOCK = 20
 
 
 def numpy_rk4_advance(plant: Any, x: Array, tau: Array, Ts: float, substeps: int) -> Array:
@@ -667,8 +669,10 @@ def plant_timing(replay: ReplayData) -> dict[str, Any]:
 
     Three writings of the same model, each with a fresh plant of the scenario: the one
     runs use (compiled, `auvctl.plant_kernel`, when numba is installed), the numpy
-    reference path (``AUVCTL_PLANT=numpy``) and `numpy_rk4_advance`; the two numpy ones on
-    the first `NUMPY_PLANT_INTERVALS` intervals only.
+    reference path (``AUVCTL_PLANT=numpy``) and `numpy_rk4_advance`. The first is timed on
+    every interval (its statistics); the ratios come from the three taken in turn on each
+    of the first `NUMPY_PLANT_INTERVALS` intervals, in blocks of `PLANT_BLOCK` (pairing, as
+    the machine drifts).
 
     Returns
     -------
@@ -705,11 +709,27 @@ def plant_timing(replay: ReplayData) -> dict[str, Any]:
     fast = build_plant(s, vehicle)
     fast.compile_after = 0
     fast_s, fast_x = timed(lambda a, b: fast.advance(a, b, Ts, substeps), n)
+    # the ratios from the three writings taken in turn, in blocks of `PLANT_BLOCK`
+    # intervals (fresh plants, each its own waves): the machine's speed drifts, so one
+    # pass after another would time it; a block keeps each writing's data in cache
+    pair = build_plant(s, vehicle)
+    pair.compile_after = 0
     ref = build_plant(s, vehicle)
     ref.compiled = False
-    ref_s, ref_x = timed(lambda a, b: ref.advance(a, b, Ts, substeps), few)
     plain = build_plant(s, vehicle)
-    plain_s, _ = timed(lambda a, b: numpy_rk4_advance(plain, a, b, Ts, substeps), few)
+    writings = (lambda a, b: pair.advance(a, b, Ts, substeps),
+                lambda a, b: ref.advance(a, b, Ts, substeps),
+                lambda a, b: numpy_rk4_advance(plain, a, b, Ts, substeps))
+    turn_s, ref_x = np.zeros((3, few)), np.zeros((few, 12))
+    for start in range(0, few, PLANT_BLOCK):
+        for i, advance in enumerate(writings):
+            for k in range(start, min(start + PLANT_BLOCK, few)):
+                t0 = time.perf_counter()
+                out = advance(x[k], tau[k])
+                turn_s[i, k] = time.perf_counter() - t0
+                if i == 1:
+                    ref_x[k] = out
+    pair_s, ref_s, plain_s = turn_s
     med = lambda a: float(np.median(a)) if a.size else math.nan  # noqa: E731
     return {
         "compiled": interval_kernel() is not None,
@@ -718,7 +738,7 @@ def plant_timing(replay: ReplayData) -> dict[str, Any]:
         "interval_ms": _ms_stats(fast_s),
         "numpy_interval_ms": _ms_stats(ref_s),
         "plain_numpy_interval_ms": _ms_stats(plain_s),
-        "ratio_to_plain_numpy": med(fast_s[:few]) / med(plain_s),
+        "ratio_to_plain_numpy": med(pair_s) / med(plain_s),
         "numpy_ratio_to_plain_numpy": med(ref_s) / med(plain_s),
         "max_abs_difference": float(np.abs(fast_x[:few] - ref_x).max()) if few else None,
     }
