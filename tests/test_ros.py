@@ -474,6 +474,28 @@ def test_plant_node_interrupted_writes_a_partial_log(ros, tmp_path):
     assert np.allclose(res.time, 0.1 * np.arange(res.n))
 
 
+def test_a_bindings_error_during_a_shutdown_under_way_is_the_interrupt(monkeypatch):
+    # rclpy shuts the context down from its signal thread: the bindings' RuntimeError can
+    # come while ok() is still true. It is the interrupt once the context goes down within
+    # the grace period, and a real error when it stays up
+    from auvctl.ros import wire
+
+    calls = {"n": 0}
+
+    def ok_for_three_looks():
+        calls["n"] += 1
+        return calls["n"] <= 3
+
+    monkeypatch.setattr(wire.rclpy, "ok", ok_for_three_looks)
+    with pytest.raises(KeyboardInterrupt), wire.shutdown_as_interrupt():
+        raise RuntimeError("Unable to convert call argument '0' to Python object")
+    assert calls["n"] > 3  # it looked again until the context was down
+    monkeypatch.setattr(wire.rclpy, "ok", lambda: True)
+    monkeypatch.setattr(wire, "SHUTDOWN_GRACE", 0.05)
+    with pytest.raises(RuntimeError, match="a real one"), wire.shutdown_as_interrupt():
+        raise RuntimeError("a real one")
+
+
 def test_bad_frames_parameter_is_exit_2(tmp_path):
     r = subprocess.run([*AUVCTL, "ros", "control", "case2_test1", "--ros-args", "-p",
                         "frames:=nwu"], capture_output=True, text=True, env=dict(os.environ),

@@ -4,6 +4,7 @@ modules import this one)."""
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -37,6 +38,9 @@ TOPICS = {
 FRAME_IDS = {"enu": ("map", "base_link"), "ned": ("map_ned", "base_link_frd")}
 #: the diagnostics status of one QP is named ``auvctl_controller/<qp>``
 DIAG_PREFIX = "auvctl_controller/"
+#: how long (s) a RuntimeError of the bindings waits for a shutdown under way to show
+#: (`shutdown_as_interrupt`)
+SHUTDOWN_GRACE = 1.0
 
 OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR
 
@@ -65,6 +69,12 @@ def shutdown_as_interrupt() -> Iterator[None]:
     except ExternalShutdownException:
         raise KeyboardInterrupt from None
     except RuntimeError:
+        # rclpy shuts the context down from its own signal thread: the bindings' error can
+        # come while that is still under way, so give it a moment before calling the error
+        # real (seen once in ~20 CI runs with ok() still true at the first look)
+        deadline = time.monotonic() + SHUTDOWN_GRACE
+        while rclpy.ok() and time.monotonic() < deadline:
+            time.sleep(0.01)
         if rclpy.ok():
             raise  # the context is up: a real error
         raise KeyboardInterrupt from None
