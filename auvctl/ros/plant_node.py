@@ -37,6 +37,10 @@ from auvctl.scenario import LoadedScenario
 from auvctl.simulator import SimulationResult, StepCallback
 
 NODE_NAME = "auvctl_plant"
+#: the controller's record topics the plant logs from, besides its wrenches
+RECORD_TOPICS = ("reference", "reachable", "diagnostics")
+#: how long (s) the plant waits, once a controller is there, for its records' publishers
+RECORDS_GRACE = 2.0
 
 
 def qp_names_of(loaded: LoadedScenario) -> tuple[str, ...]:
@@ -129,12 +133,20 @@ class LockStepController(Node):
 
     def wait_for_controller(self) -> bool:
         """Wait (``startup_timeout``) until a controller subscribes odometry and publishes
-        wrenches, so that step 0 is not lost to discovery."""
+        wrenches, so that step 0 is not lost to discovery; then up to `RECORDS_GRACE` for
+        its records' publishers (references, diagnostics), which discovery may bring a
+        moment later: step 0's records would otherwise be NaN in the log. A controller
+        that publishes only wrenches pays that grace once."""
         t = self.w.topics
         end = time.monotonic() + self.startup_timeout
         while time.monotonic() < end:
             if (self.count_subscribers(t["odometry"]) > 0
                     and self.count_publishers(t["wrench"]) > 0):
+                records = time.monotonic() + RECORDS_GRACE
+                while time.monotonic() < records and not all(
+                        self.count_publishers(t[r]) > 0 for r in RECORD_TOPICS):
+                    with wire.shutdown_as_interrupt():
+                        rclpy.spin_once(self, timeout_sec=0.05)
                 return True
             with wire.shutdown_as_interrupt():
                 rclpy.spin_once(self, timeout_sec=0.05)
