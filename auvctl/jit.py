@@ -60,3 +60,11 @@ class LazyKernel:
                 warnings.warn(f"auvctl: {self.what} is unavailable ({self.unavailable}); "
                               f"using {self.fallback}", RuntimeWarning, stacklevel=3)
         return self._kernel
+
+
+def kernels_from(steps: int, after: int) -> int:
+    """The step a run of ``steps`` steps switches to a compiled kernel at, given the
+    default switch ``after``: 0 when the run reaches ``after`` (it pays for numba's load
+    either way, so it may as well take the kernel from the start), else ``after`` (never
+    reached: the run stays on numpy and never imports numba)."""
+    return 0 if steps >= after else after

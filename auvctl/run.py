@@ -13,6 +13,7 @@ from auvctl.controller.factory import build_controller, check_solver
 from auvctl.environment import WaveModel
 from auvctl.errors import InputError, Problem
 from auvctl.estimator.base import Estimator
+from auvctl.jit import kernels_from
 from auvctl.reference import Docking, Reference, Spiral, Waypoints
 from auvctl.scenario import LoadedScenario, Scenario, SpiralReference, observer_metadata
 from auvctl.sensors import MeasurementModel, measurement_rng
@@ -66,12 +67,9 @@ def build_plant(s: Scenario, vehicle: Vehicle, substeps: int | None = None) -> P
     c = s.disturbance.current
     current = np.asarray(c.velocity_ned, dtype=float) if c.enabled else None
     # the numpy path's head start is worth its import saving only for cheap intervals: a
-    # plant of many sub-steps goes to the kernel (the same numbers) sooner; a run that will
-    # get there anyway pays the kernel's load either way, so it takes the kernel from the
-    # start
-    compile_after = min(COMPILE_AFTER, max(1, COMPILE_AFTER * 10 // n))
-    if s.simulation.steps >= compile_after:
-        compile_after = 0
+    # plant of many sub-steps goes to the kernel (the same numbers) sooner
+    compile_after = kernels_from(s.simulation.steps,
+                                 min(COMPILE_AFTER, max(1, COMPILE_AFTER * 10 // n)))
     return Plant(vehicle, waves, current, compile_after=compile_after)
 
 

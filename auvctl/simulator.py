@@ -49,7 +49,8 @@ class Plant:
         numbers, so the switch changes nothing): a short run never pays for importing
         numba and loading or compiling the kernel (~0.5 s per process, a few seconds the
         first time), which only a run of some hundred intervals wins back.
-        `auvctl.run.build_plant` sets it to 0 for a run that reaches it anyway.
+        `auvctl.run.build_plant` sets it to 0 for a run that reaches it anyway
+        (`auvctl.jit.kernels_from`).
     """
 
     vehicle: Vehicle

@@ -6,6 +6,7 @@ import numpy as np
 
 from auvctl.controller.base import ConstraintSet, Controller
 from auvctl.controller.velocity_mpc import KERNELS_AFTER, MPCWeights, VelocityFormMPC
+from auvctl.jit import kernels_from
 from auvctl.reference import Reference
 from auvctl.scenario import Scenario, weight_matrix, workspace_bounds
 from auvctl.vehicle import Vehicle
@@ -66,9 +67,7 @@ def build_controller(s: Scenario, vehicle: Vehicle, reference: Reference) -> Con
                            scheduling=c.scheduling,
                            scheduling_iterations=c.scheduling_iterations,
                            kernels=s.solver.interface == "direct",
-                           # a run long enough to reach the kernels takes them from the start
-                           kernels_after=(0 if s.simulation.steps >= KERNELS_AFTER
-                                          else KERNELS_AFTER))
+                           kernels_after=kernels_from(s.simulation.steps, KERNELS_AFTER))
 
 
 def check_solver(s: Scenario, source: str) -> None:

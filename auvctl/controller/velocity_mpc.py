@@ -92,7 +92,7 @@ def select_Q(y_d: Array, y_d_prev: Array, weights: MPCWeights) -> tuple[Array, b
 
 #: steps on numpy before the compiled kernels take over (``kernels``): a short run never
 #: pays for importing numba and loading the kernels (as the plant's `COMPILE_AFTER`); a
-#: scenario run that reaches it takes them from the start (`build_controller`)
+#: scenario run that reaches it takes them from the start (`auvctl.jit.kernels_from`)
 KERNELS_AFTER = 250
 
 #: Settings of the one more accurate re-solve of a QP whose "almost solved" answer failed
@@ -335,7 +335,9 @@ class VelocityFormMPC:
         self.kernels_after = int(kernels_after)
         self._steps = 0
         if self._kernels_pending and self.kernels_after <= 0:
-            self._load_kernels()  # now, so that their load is not counted as a step's time
+            # from the first step on (numba loads their cached code at their first call,
+            # in that step)
+            self._load_kernels()
         self.memory = PlanMemory(Nu)
         self.r_prev: Array | None = None
         self.skip_governor = skip_governor
