@@ -245,7 +245,7 @@ class DenseQP:
 
     @property
     def variables(self) -> list[cp.Variable]:
-        return [self.problem.dense_qp.u]
+        return [self.problem.dense_qp.u]  # `problem` builds the variable on first use
 
     def set(self, Hq: Array, g: Array, c: float, G: Array, h: Array,
             E: Array | None = None, e: Array | None = None) -> None:

@@ -316,13 +316,10 @@ class VelocityFormMPC:
                 WorkspaceRecoveryProblem,
             )
 
-            # the stage-wise forms only when preview or predicted scheduling need them
-            staged = ({"scheduled": scheduled}, {"preview": preview, "scheduled": scheduled}
-                      ) if (preview or scheduled) else ({}, {})
             self.governor = ReachableReferenceProblem(N, Nu, Bnu, gov_limits, weights.P,
-                                                      **staged[0])
+                                                      scheduled=scheduled)
             self.mpc = VelocityMPCProblem(N, Nu, Bnu, limits, weights.Q1, weights.Q2,
-                                          weights.R, **staged[1])
+                                          weights.R, preview=preview, scheduled=scheduled)
             recovery = WorkspaceRecoveryProblem
         else:
             raise ValueError(f"unknown formulation {formulation!r}")
