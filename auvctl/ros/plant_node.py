@@ -118,18 +118,22 @@ class LockStepController(Node):
             self.inbox[role][ns] = m
         return keep
 
-    def _wait(self, role: str, ns: int, timeout: float) -> object | None:
-        end = time.monotonic() + timeout
-        box = self.inbox[role]
-        while ns not in box:
+    def _spin_until(self, done: Callable[[], bool], seconds: float) -> bool:
+        """Spin until ``done()`` or ``seconds`` pass; whether it was done. Ctrl-C or SIGTERM
+        raise KeyboardInterrupt: the simulator then ends the run as interrupted and keeps
+        the rows so far."""
+        end = time.monotonic() + seconds
+        while not done():
             left = end - time.monotonic()
             if left <= 0:
-                return None
-            # Ctrl-C or SIGTERM: the simulator ends the run as interrupted and keeps the
-            # rows so far
+                return False
             with wire.shutdown_as_interrupt():
                 rclpy.spin_once(self, timeout_sec=min(left, 0.05))
-        return box[ns]
+        return True
+
+    def _wait(self, role: str, ns: int, timeout: float) -> object | None:
+        box = self.inbox[role]
+        return box[ns] if self._spin_until(lambda: ns in box, timeout) else None
 
     def wait_for_controller(self) -> bool:
         """Wait (``startup_timeout``) until a controller subscribes odometry and publishes
@@ -138,19 +142,13 @@ class LockStepController(Node):
         moment later: step 0's records would otherwise be NaN in the log. A controller
         that publishes only wrenches pays that grace once."""
         t = self.w.topics
-        end = time.monotonic() + self.startup_timeout
-        while time.monotonic() < end:
-            if (self.count_subscribers(t["odometry"]) > 0
-                    and self.count_publishers(t["wrench"]) > 0):
-                records = time.monotonic() + RECORDS_GRACE
-                while time.monotonic() < records and not all(
-                        self.count_publishers(t[r]) > 0 for r in RECORD_TOPICS):
-                    with wire.shutdown_as_interrupt():
-                        rclpy.spin_once(self, timeout_sec=0.05)
-                return True
-            with wire.shutdown_as_interrupt():
-                rclpy.spin_once(self, timeout_sec=0.05)
-        return False
+        if not self._spin_until(lambda: (self.count_subscribers(t["odometry"]) > 0
+                                         and self.count_publishers(t["wrench"]) > 0),
+                                self.startup_timeout):
+            return False
+        self._spin_until(lambda: all(self.count_publishers(t[r]) > 0 for r in RECORD_TOPICS),
+                         RECORDS_GRACE)
+        return True
 
     def step(self, k: int, t: float, x: Array, x_prev: Array, tau_prev: Array) -> ControlStep:
         """Publish ``/clock`` and the odometry of step ``k``; return the wrench stamped
