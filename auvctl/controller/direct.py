@@ -31,15 +31,16 @@ class DirectDAQP:
     one two-sided row ``-c <= a u <= b`` for DAQP: half the rows.
 
     **Screening (exact).** DAQP's setup (the Cholesky factor ``R`` of the Hessian and
-    ``A R^-1`` for every row) costs far more than its iterations on these QPs (~0.5 us per
-    row, against tens of ns per iteration), and at an optimum only a few of the 128
-    two-sided rows are active. So each solve first takes the equalities and the rows that
-    were active at the last solve of this QP, then checks the answer against every row
-    (one product ``G u``); rows it violates by more than `SCREEN_TOL` (relative to the
-    row's bound) join the set and the QP is solved again, until no row is violated. The
-    answer is then the full QP's: it minimises a strictly convex cost over a superset of the
-    feasible set and lies in the feasible set. A reduced QP that is infeasible proves the
-    full one infeasible. Any other failure of a reduced solve is retried on all rows.
+    ``A R^-1`` for every row) costs far more than its iterations on these QPs (Case 1's
+    MPC: ~65 us on all 140 rows, ~35 us on the 12 equalities alone, one iteration of
+    tens of ns), and at an optimum only a few of the 128 two-sided rows are active. So
+    each solve first takes the equalities and the rows that were active at the last solve
+    of this QP, then checks the answer against every row (one product ``G u``); rows it
+    violates by more than `SCREEN_TOL` (relative to the row's bound) join the set and the
+    QP is solved again, until no row is violated. The answer is then the full QP's: it
+    minimises a strictly convex cost over a superset of the feasible set and lies in the
+    feasible set. A reduced QP that is infeasible proves the full one infeasible. Any other
+    failure of a reduced solve is retried on all rows.
 
     Each QP keeps the active set of its last solve, which starts the next one (DAQP's
     ``sense`` flag 1): the QPs of consecutive steps are close, so most constraints that
@@ -77,8 +78,8 @@ class DirectDAQP:
     @staticmethod
     def _layout(qp) -> dict[str, Any]:
         """The QP's two-sided row layout (built once per QP shape): for two-sided row
-        ``t``, the ``G`` rows of its upper and lower bound (``-1``: none), and for every
-        ``G`` row its two-sided row."""
+        ``t``, the ``G`` row of its upper bound and whether it has a lower one (and which),
+        and for every ``G`` row its two-sided row."""
         d, ws = qp.data, qp.workspace
         G = d["G"]
         m_e = 0 if d["E"] is None else len(d["e"])
@@ -95,14 +96,14 @@ class DirectDAQP:
         single = np.flatnonzero(~used)
         upper.append(single)
         lower.append(np.full(len(single), -1))
-        ws["up"], ws["lo"] = np.concatenate(upper), np.concatenate(lower)
+        ws["up"], lo = np.concatenate(upper), np.concatenate(lower)
         m_i = len(ws["up"])
         two_of = np.empty(len(G), dtype=np.intp)
         two_of[ws["up"]] = np.arange(m_i)
-        has_lo = ws["lo"] >= 0
-        two_of[ws["lo"][has_lo]] = np.flatnonzero(has_lo)
+        has_lo = lo >= 0
+        two_of[lo[has_lo]] = np.flatnonzero(has_lo)
         ws["two_of"], ws["has_lo"], ws["m_i"], ws["m_e"] = two_of, has_lo, m_i, m_e
-        ws["lo_safe"] = np.where(has_lo, ws["lo"], 0)
+        ws["lo_safe"] = np.where(has_lo, lo, 0)  # a valid index where there is no lower row
         # the last solve's active set: two-sided row -> sense flag (0: inactive)
         ws["warm"] = np.zeros(m_i, dtype=np.int32)
         return ws
