@@ -4,12 +4,11 @@ and CVXPY, and the ``solver.preset = "fast"`` switch (``--fast``)."""
 
 from __future__ import annotations
 
-import subprocess
 import sys
 
 import numpy as np
 import pytest
-from cli_helpers import invoke, no_traceback
+from cli_helpers import fresh_python, invoke, no_traceback
 
 from auvctl.controller import constraint_set, weights
 from auvctl.controller.condensed import CondensedGovernor, CondensedMPC, CondensedPrediction
@@ -217,7 +216,6 @@ def test_a_key_that_contradicts_the_preset_is_an_error_naming_it(key, value):
 
 
 def test_the_preset_without_daqp_names_the_key_and_the_install(monkeypatch):
-    import sys
 
     from auvctl.controller.direct import _rejected_daqp_options
 
@@ -255,9 +253,7 @@ def test_a_fast_run_never_imports_cvxpy():
         "assert res.complete and res.fallback_steps() == 0\n"
         "print(sorted(m for m in ('cvxpy', 'clarabel', 'daqp') if m in sys.modules))\n"
     )
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
-    assert r.stdout.strip() == "['daqp']"
+    assert fresh_python(code).strip() == "['daqp']"
 
 
 def test_simulate_fast_plans_within_1e_3_of_tau_max_of_the_default_path(logs):
@@ -363,8 +359,6 @@ def test_the_bounds_written_in_place_are_the_stacked_bounds():
 
 
 def test_only_the_fast_path_loads_the_compiled_controller_kernels():
-    import subprocess
-    import sys
 
     code = ("import sys\n"
             "from auvctl.scenario import load_scenario\n"
@@ -374,9 +368,7 @@ def test_only_the_fast_path_loads_the_compiled_controller_kernels():
             "parts = build_run(load_scenario('case1_spiral'))\n"
             "build_controller(s, parts.vehicle, parts.reference)\n"
             "print('numba' in sys.modules, 'auvctl.controller.fast_kernel' in sys.modules)\n")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True, timeout=300)
-    assert out.stdout.split() == ["False", "False"]
+    assert fresh_python(code).split() == ["False", "False"]
 
 
 def test_the_compiled_plan_check_gives_check_plans_verdict(compiled):

@@ -4,8 +4,8 @@ stack, and the controllers still load from ``auvctl.controller`` when asked for.
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
+
+from cli_helpers import fresh_python
 
 CORE = ("auvctl.simulator", "auvctl.log", "auvctl.metrics", "auvctl.plots",
         "auvctl.scenario", "auvctl.vehicle")
@@ -14,10 +14,8 @@ CORE = ("auvctl.simulator", "auvctl.log", "auvctl.metrics", "auvctl.plots",
 def _loaded_after(code: str) -> set[str]:
     """Top-level module names in ``sys.modules`` after running ``code`` in a fresh
     interpreter (this process has loaded CVXPY long ago)."""
-    out = subprocess.run(
-        [sys.executable, "-c", f"{code}\nimport sys\nprint(' '.join(sys.modules))"],
-        capture_output=True, text=True, check=True, timeout=300)
-    return {name.split(".")[0] for name in out.stdout.split()}
+    out = fresh_python(f"{code}\nimport sys\nprint(' '.join(sys.modules))")
+    return {name.split(".")[0] for name in out.split()}
 
 
 def test_the_core_does_not_import_the_solver_stack():
@@ -53,9 +51,5 @@ def test_the_command_line_sizes_blas_to_one_thread_before_numpy_loads():
             "print(os.environ['OPENBLAS_NUM_THREADS'], os.environ['MKL_NUM_THREADS'])\n")
     env = {k: v for k, v in os.environ.items()
            if k not in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OMP_NUM_THREADS")}
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True, env=env).stdout.split()
-    assert out == ["1", "1"]
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True, env={**env, "OPENBLAS_NUM_THREADS": "2"}).stdout.split()
-    assert out == ["2", "1"]
+    assert fresh_python(code, env).split() == ["1", "1"]
+    assert fresh_python(code, {**env, "OPENBLAS_NUM_THREADS": "2"}).split() == ["2", "1"]

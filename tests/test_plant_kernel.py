@@ -10,6 +10,7 @@ import sys
 
 import numpy as np
 import pytest
+from cli_helpers import fresh_python
 
 from auvctl.bench import numpy_rk4_advance
 from auvctl.environment import WaveModel, WaveParameters
@@ -143,9 +144,7 @@ def test_no_writable_cache_folder_falls_back_to_an_in_memory_compile(tmp_path):
         "p = Plant(load_vehicle(), w, compile_after=0)\n"
         "print(p.advance(np.zeros(12), np.ones(6), 0.1, 10)[6])\n"
     )
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
-    assert np.isfinite(float(r.stdout.strip()))
+    assert np.isfinite(float(fresh_python(code).strip()))
 
 
 def test_a_short_run_never_imports_numba(tmp_path):
@@ -160,9 +159,7 @@ def test_a_short_run_never_imports_numba(tmp_path):
         "assert res.complete\n"
         "print('numba' in sys.modules)\n"
     )
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
-    assert r.stdout.strip() == "False"
+    assert fresh_python(code).strip() == "False"
 
 
 def test_the_plant_switches_to_the_kernel_after_compile_after_intervals(vehicle):
