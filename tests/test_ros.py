@@ -496,6 +496,31 @@ def test_a_bindings_error_during_a_shutdown_under_way_is_the_interrupt(monkeypat
         raise RuntimeError("a real one")
 
 
+def test_a_signal_while_a_node_runs_is_raised_at_the_nodes_own_points(monkeypatch):
+    # Ctrl-C inside rclpy's code can leave a half-built object whose __del__ prints a
+    # traceback; under deferred_interrupts the signal only sets a flag, raised by the node
+    from auvctl.ros import wire
+
+    monkeypatch.setattr(wire.rclpy, "ok", lambda: True)  # the context still up
+    monkeypatch.setattr(wire, "SHUTDOWN_GRACE", 0.05)
+    before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    with wire.deferred_interrupts():
+        wire.check_interrupt()  # nothing came yet
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            os.kill(os.getpid(), sig)
+            time.sleep(0.05)  # no KeyboardInterrupt here, and the process lives on
+            with pytest.raises(KeyboardInterrupt):
+                wire.check_interrupt()
+            with pytest.raises(KeyboardInterrupt), wire.shutdown_as_interrupt():
+                pass  # a body that ends normally raises the signal at its end
+            with pytest.raises(KeyboardInterrupt), wire.shutdown_as_interrupt():
+                # with the signal come, the bindings' error is the interrupt even while
+                # ok() is still true
+                raise RuntimeError("Unable to convert call argument '0' to Python object")
+            wire._INTERRUPTED.clear()
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
+
+
 def test_bad_frames_parameter_is_exit_2(tmp_path):
     r = subprocess.run([*AUVCTL, "ros", "control", "case2_test1", "--ros-args", "-p",
                         "frames:=nwu"], capture_output=True, text=True, env=dict(os.environ),

@@ -261,18 +261,20 @@ def run_controller(loaded_for: Callable[[float | None], LoadedScenario],
     ros_args : list of str
         The ``--ros-args ...`` part of the command line.
     """
-    rclpy.init(args=["auvctl", *ros_args])
-    try:
-        ts = wire.startup_Ts(NODE_NAME)
-        node = ControllerNode(loaded_for(ts))
+    with wire.deferred_interrupts():
+        rclpy.init(args=["auvctl", *ros_args])
         try:
-            with wire.shutdown_as_interrupt():
-                rclpy.spin(node)
-        except KeyboardInterrupt:
-            pass  # Ctrl-C or SIGTERM: rclpy's handler has shut the context down
+            wire.check_interrupt()  # a signal before rclpy.init did not shut the context
+            ts = wire.startup_Ts(NODE_NAME)
+            node = ControllerNode(loaded_for(ts))
+            try:
+                with wire.shutdown_as_interrupt():
+                    rclpy.spin(node)
+            except KeyboardInterrupt:
+                pass  # Ctrl-C or SIGTERM: rclpy's handler has shut the context down
+            finally:
+                node.destroy_node()
         finally:
-            node.destroy_node()
-    finally:
-        if rclpy.ok():
-            rclpy.shutdown()
+            if rclpy.ok():
+                rclpy.shutdown()
     return 0

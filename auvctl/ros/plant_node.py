@@ -153,14 +153,16 @@ class LockStepController(Node):
     def step(self, k: int, t: float, x: Array, x_prev: Array, tau_prev: Array) -> ControlStep:
         """Publish ``/clock`` and the odometry of step ``k``; return the wrench stamped
         ``k Ts`` (or hold the last valid input, counted, when it is late or non-finite)."""
+        wire.check_interrupt()  # Ctrl-C during the plant's part of the last step
         ns = wire.ns_of_time(k * self.Ts)
         self.ns = ns
         for box in self.inbox.values():
             for old in [s for s in box if s < ns]:
                 del box[old]
-        self.pub_clock.publish(Clock(clock=wire.stamp(ns)))
-        t0 = time.perf_counter()
-        self.pub_odom.publish(wire.odometry_msg(x, ns, self.w))
+        with wire.shutdown_as_interrupt():  # the context may be going down
+            self.pub_clock.publish(Clock(clock=wire.stamp(ns)))
+            t0 = time.perf_counter()
+            self.pub_odom.publish(wire.odometry_msg(x, ns, self.w))
         timeout = self.startup_timeout if k == 0 else self.wrench_timeout
         m = self._wait("wrench", ns, timeout)
         nan6 = np.full(6, np.nan)
@@ -237,20 +239,22 @@ def run_plant(loaded_for: Callable[[float | None], LoadedScenario], ros_args: li
     """
     from auvctl.run import run_scenario
 
-    rclpy.init(args=["auvctl", *ros_args])
-    try:
-        ts = wire.startup_Ts(NODE_NAME)
-        loaded = loaded_for(ts)
-        s = loaded.scenario
-        node = LockStepController(qp_names_of(loaded), s.controller.N, s.simulation.Ts)
+    with wire.deferred_interrupts():
+        rclpy.init(args=["auvctl", *ros_args])
         try:
-            if not node.wait_for_controller():
-                return None, node.stats
-            res = run_scenario(loaded, on_step=on_step, controller=node)
-            res.metadata["controller"] = f"{s.controller.type} (ROS 2, {node.w.frames})"
-            return res, node.stats
+            wire.check_interrupt()  # a signal before rclpy.init did not shut the context
+            ts = wire.startup_Ts(NODE_NAME)
+            loaded = loaded_for(ts)
+            s = loaded.scenario
+            node = LockStepController(qp_names_of(loaded), s.controller.N, s.simulation.Ts)
+            try:
+                if not node.wait_for_controller():
+                    return None, node.stats
+                res = run_scenario(loaded, on_step=on_step, controller=node)
+                res.metadata["controller"] = f"{s.controller.type} (ROS 2, {node.w.frames})"
+                return res, node.stats
+            finally:
+                node.destroy_node()
         finally:
-            node.destroy_node()
-    finally:
-        if rclpy.ok():
-            rclpy.shutdown()
+            if rclpy.ok():
+                rclpy.shutdown()

@@ -4,6 +4,8 @@ modules import this one)."""
 
 from __future__ import annotations
 
+import signal
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -55,6 +57,42 @@ class WireSettings:
     topics: dict[str, str]
 
 
+#: set by the nodes' Ctrl-C / SIGTERM handler (`deferred_interrupts`)
+_INTERRUPTED = threading.Event()
+
+
+@contextmanager
+def deferred_interrupts() -> Iterator[None]:
+    """Ctrl-C and SIGTERM, while a node runs, set a flag instead of raising at once.
+
+    Python raises ``KeyboardInterrupt`` at whatever line runs when the signal comes, and
+    inside rclpy that can be half-way through an object's ``__init__`` (an executor's
+    ``Task``): the interrupt is handled, but the half-built object's ``__del__`` later
+    prints a traceback ("Exception ignored in ... Task.__del__"), once in a few dozen CI
+    runs. So the handler only sets a flag, and the nodes raise the interrupt at points of
+    their own (`check_interrupt`, `shutdown_as_interrupt`).
+
+    Enter it before ``rclpy.init``: rclpy's own handler, installed then, shuts the context
+    down (which wakes a waiting spin) and calls the handler it found, this one. The
+    previous handlers are restored on exit.
+    """
+    _INTERRUPTED.clear()
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    for sig in previous:
+        signal.signal(sig, lambda *_: _INTERRUPTED.set())
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def check_interrupt() -> None:
+    """Raise ``KeyboardInterrupt`` if Ctrl-C or SIGTERM came (`deferred_interrupts`)."""
+    if _INTERRUPTED.is_set():
+        raise KeyboardInterrupt
+
+
 @contextmanager
 def shutdown_as_interrupt() -> Iterator[None]:
     """Turn rclpy's shutdown on Ctrl-C or SIGTERM into ``KeyboardInterrupt``.
@@ -62,7 +100,8 @@ def shutdown_as_interrupt() -> Iterator[None]:
     rclpy's signal handler shuts the context down, and a spin then raises
     ``ExternalShutdownException`` -- or, when the signal lands while a message is being
     taken, a bare ``RuntimeError`` from the bindings ("Unable to convert call argument").
-    Either, once the context is down, is the interrupt, not a failure of the node.
+    Either, once the signal has come or the context is down, is the interrupt, not a
+    failure of the node. A signal that came while the body ran is raised at its end.
     """
     try:
         yield
@@ -73,11 +112,12 @@ def shutdown_as_interrupt() -> Iterator[None]:
         # come while that is still under way, so give it a moment before calling the error
         # real (seen once in ~20 CI runs with ok() still true at the first look)
         deadline = time.monotonic() + SHUTDOWN_GRACE
-        while rclpy.ok() and time.monotonic() < deadline:
+        while rclpy.ok() and not _INTERRUPTED.is_set() and time.monotonic() < deadline:
             time.sleep(0.01)
-        if rclpy.ok():
-            raise  # the context is up: a real error
+        if rclpy.ok() and not _INTERRUPTED.is_set():
+            raise  # the context is up and no signal came: a real error
         raise KeyboardInterrupt from None
+    check_interrupt()
 
 
 def declare_fixed(node: Node, name: str, default, *, any_type: bool = False):
