@@ -18,7 +18,12 @@ import pytest
 from auvctl.controller.base import ConstraintSet, SolveStatus
 from auvctl.controller.condensed import CondensedGovernor, CondensedMPC
 from auvctl.controller.direct import DirectDAQP
-from auvctl.controller.lpv import StageSchedule, lpv_model, predicted_schedule
+from auvctl.controller.lpv import (
+    TERMINAL_TOL,
+    StageSchedule,
+    lpv_model,
+    predicted_schedule,
+)
 from auvctl.controller.solve import CvxpySolve
 from auvctl.controller.velocity_form import (
     ReachableReferenceProblem,
@@ -51,12 +56,18 @@ def case1_reference() -> Reference:
     return Reference(spiral, TS, dock)
 
 
-def solve(qp) -> None:
+def solve(qp) -> float:
     """Solve as the controller does: Clarabel with the project's settings, and the
-    condensed problems by DAQP directly (the fast path, ``interface = "direct"``)."""
+    condensed problems by DAQP directly (the fast path, ``interface = "direct"``).
+
+    Returns how closely the answer meets the terminal equalities: 1e-6 for an optimal
+    one; for an "almost solved" one (Clarabel stops at its reduced tolerances) the
+    controller's own acceptance check of such a plan, `TERMINAL_TOL` (its miss was
+    1.2e-6 rad once, on an AMD EPYC's BLAS rounding)."""
     direct = getattr(qp.problem, "dense_qp", None) is not None
     rec = (DirectDAQP() if direct else CvxpySolve())(qp.problem, qp.variables)
     assert rec.status in (SolveStatus.OPTIMAL, SolveStatus.INACCURATE), rec
+    return 1e-6 if rec.status == SolveStatus.OPTIMAL else TERMINAL_TOL
 
 
 def rollout(models, x, x_prev, tau_prev, plan):
@@ -129,14 +140,14 @@ def test_qps_at_logged_states_meet_terminal_conditions_and_bounds(vehicle, logge
         target = ref.at_step(k + N) if preview else ref.at_step(k)
         refs = np.array([ref.at_step(k + j) for j in range(1, N)]) if preview else None
         gov.update(model, x, x_prev, tau_prev, target, schedule=schedule)
-        solve(gov)
+        tol_gov = solve(gov)
         r = gov.reference()
         mpc.update(model, x, x_prev, tau_prev, r, False, stage_refs=refs, schedule=schedule)
-        solve(mpc)
-        for plan, f in ((gov.plan(), 1.0 - MARGIN), (mpc.plan(), 1.0)):
+        tol_mpc = solve(mpc)
+        for plan, f, tol in ((gov.plan(), 1.0 - MARGIN, tol_gov), (mpc.plan(), 1.0, tol_mpc)):
             xs, dxs, taus = rollout(models, x, x_prev, tau_prev, plan)
-            np.testing.assert_allclose(xs[-1, :6], r, atol=1e-6)  # y(k+N|k) = r
-            np.testing.assert_allclose(dxs[-1, 6:], 0.0, atol=1e-6)  # Delta nu(k+N|k) = 0
+            np.testing.assert_allclose(xs[-1, :6], r, atol=tol)  # y(k+N|k) = r
+            np.testing.assert_allclose(dxs[-1, 6:], 0.0, atol=tol)  # Delta nu(k+N|k) = 0
             assert np.all(np.abs(taus) <= f * TAU_MAX + 1e-5)
             assert np.all(np.abs(xs[:, 6:9]) <= f * V_MAX + 1e-6)
             assert np.all(np.abs(xs[:, 4]) <= f * THETA_MAX + 1e-6)

@@ -194,3 +194,40 @@ def test_call_options_are_merged_over_the_instance_options_for_that_call():
     settings = problem._solver_cache["CLARABEL"].get_settings()
     assert settings.iterative_refinement_enable is False and settings.max_iter > 1
     assert solve.options == DEFAULT_OPTIONS["CLARABEL"]
+
+
+def test_an_answer_cut_off_at_the_iteration_limit_is_checked_then_re_solved(monkeypatch):
+    """Clarabel stopped by its iteration limit keeps its last iterate: reported INACCURATE
+    ("solver status user_limit"), so the plan check decides, and a failing one is solved
+    once more. The QP: the point nearest c = (2, -3, 0.5) in the box |x_i| <= 1, whose
+    answer is the clipped c = (1, -1, 0.5) by hand."""
+    import cvxpy as cp
+
+    from auvctl.controller.velocity_mpc import checked_answer
+
+    x = cp.Variable(3)
+    c = np.array([2.0, -3.0, 0.5])
+    problem = cp.Problem(cp.Minimize(cp.sum_squares(x - c)), [x <= 1, x >= -1])
+    solve = CvxpySolve(options={"max_iter": 2})
+    rec = solve(problem, [x])
+    assert rec.status == SolveStatus.INACCURATE and "user_limit" in rec.message, rec
+    assert np.all(np.isfinite(x.value))
+    assert np.max(np.abs(x.value - [1.0, -1.0, 0.5])) > 1e-3  # two iterations: not there
+    # a check that passes: the iterate is used as it is
+    assert checked_answer(solve, problem, [x], rec, lambda: "")
+    assert "inaccurate answer checked and used" in rec.message
+    # a check that fails: solved once more (here with room to converge), then checked again
+    monkeypatch.setattr(velocity_mpc, "RESOLVE_OPTIONS",
+                        {"CLARABEL": {**velocity_mpc.RESOLVE_OPTIONS["CLARABEL"],
+                                      "max_iter": 50}})
+    rec = solve(problem, [x])
+
+    def near_the_answer() -> str:
+        miss = float(np.max(np.abs(x.value - [1.0, -1.0, 0.5])))
+        return "" if miss <= 1e-6 else f"{miss:.1e} from the answer"
+
+    assert checked_answer(solve, problem, [x], rec, near_the_answer)
+    assert rec.status == SolveStatus.OPTIMAL
+    assert "inaccurate answer rejected" in rec.message
+    assert rec.message.endswith("re-solved with iterative refinement: optimal"), rec.message
+    np.testing.assert_allclose(x.value, [1.0, -1.0, 0.5], atol=1e-6)

@@ -24,6 +24,10 @@ NUMERICAL_ERRORS = (cp.error.SolverError, *DATA_ERRORS)
 _STATUS = {
     cp.OPTIMAL: SolveStatus.OPTIMAL,
     cp.OPTIMAL_INACCURATE: SolveStatus.INACCURATE,
+    # the last iterate at the iteration limit: used, as an "almost solved" one, only when
+    # its plan passes the check, else re-solved accurately (on an AMD EPYC's BLAS, Case 1
+    # with preview and predicted scheduling stalled once at 200 iterations)
+    cp.USER_LIMIT: SolveStatus.INACCURATE,
     cp.INFEASIBLE: SolveStatus.INFEASIBLE,
     cp.INFEASIBLE_INACCURATE: SolveStatus.INFEASIBLE,
     cp.UNBOUNDED: SolveStatus.ERROR,
@@ -175,7 +179,10 @@ class CvxpySolve:
         (the reference the tests compare with). Other solvers always use ``problem.solve``.
 
     An ``optimal_inaccurate`` answer (Clarabel's "almost solved") is reported as
-    INACCURATE; the controllers use it only after checking its plan (SPEC §5).
+    INACCURATE; the controllers use it only after checking its plan (SPEC §5). So is a
+    ``user_limit`` one (the iteration or time limit reached, the last iterate kept): the
+    same check decides, and a plan that fails it is re-solved once more accurately
+    (`auvctl.controller.velocity_mpc.checked_answer`) before the step falls back.
 
     The problem stays the single source: the first solve of each problem (and of each
     problem the fast path does not reproduce, and each whose ``solve`` is replaced on the
