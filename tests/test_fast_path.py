@@ -5,13 +5,19 @@ and CVXPY, and the ``solver.preset = "fast"`` switch (``--fast``)."""
 from __future__ import annotations
 
 import sys
+from dataclasses import replace
 
 import numpy as np
 import pytest
 from cli_helpers import fresh_python, invoke, no_traceback
 
 from auvctl.controller import constraint_set, weights
-from auvctl.controller.condensed import CondensedGovernor, CondensedMPC, CondensedPrediction
+from auvctl.controller.condensed import (
+    NO_LOWER,
+    CondensedGovernor,
+    CondensedMPC,
+    CondensedPrediction,
+)
 from auvctl.controller.direct import DirectDAQP
 from auvctl.controller.lpv import lpv_model
 from auvctl.controller.solve import CvxpySolve
@@ -345,17 +351,34 @@ def test_compiled_prediction_and_rollout_match_the_numpy_reference(compiled):
 def test_the_bounds_written_in_place_are_the_stacked_bounds():
     s, vehicle, limits, w = _setup()
     N, Nu = s.controller.N, s.controller.Nu
-    g = CondensedGovernor(N, Nu, TS * vehicle.M_inv, limits.tightened(0.01), w.P)
+    # a workspace box with one side open in y and z: four one-sided box rows
+    boxed = replace(limits.tightened(0.01), box_lo=np.array([-50.0, -np.inf, -200.0]),
+                    box_hi=np.array([50.0, 40.0, np.inf]))
+    g = CondensedGovernor(N, Nu, TS * vehicle.M_inv, boxed, w.P)
+    assert len(g.box_rows) == 4
     rng = np.random.default_rng(4)
     for x, xp in _states(5, seed=4):
         model = lpv_model(vehicle, x, TS)
-        g.pred.update(model, x, xp)
         tau_prev = rng.normal(0, 100, 6)
+        # the governor's step writes its rows two-sided, in place; stacked back, they are
+        # the list of `_bounds` bit for bit, the box rows after them
+        g.update(model, x, xp, tau_prev, x[:6] + 1.0)
         G_list, h_list = g._bounds(tau_prev)
-        G, h = g._bounds_into(tau_prev)
+        G, h = g.qp.stacked()
         m = sum(len(b) for b in h_list)
         np.testing.assert_array_equal(G[:m], np.vstack(G_list))
         np.testing.assert_array_equal(h[:m], np.concatenate(h_list))
+        GN, fN = g.pred.rows("x", N - 1, slice(0, 6))
+        for row, (i, sign, b) in zip(range(m, len(h)), g.box_rows, strict=True):
+            np.testing.assert_array_equal(G[row], sign * GN[i])
+            assert h[row] == b - sign * fN[i]
+        # and the two-sided rows are the stacked ones, paired: the same QP for DAQP
+        A, up, lo = g.qp.two_sided()
+        lay = g.qp.layout
+        np.testing.assert_array_equal(A, G[lay.up])
+        np.testing.assert_array_equal(up, h[lay.up])
+        np.testing.assert_array_equal(lo[lay.has_lo], -h[lay.lo[lay.has_lo]])
+        assert np.all(lo[~lay.has_lo] == NO_LOWER)
 
 
 def test_only_the_fast_path_loads_the_compiled_controller_kernels():

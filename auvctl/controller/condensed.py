@@ -21,6 +21,7 @@ give the same plans.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -209,26 +210,73 @@ def _dense_problem(qp: DenseQP) -> cp.Problem:
     return problem
 
 
+#: the lower bound of a two-sided row that has none (DAQP's infinity)
+NO_LOWER = -1e30
+
+
+@dataclass(frozen=True)
+class RowLayout:
+    """How the rows of ``G u <= h`` pair into two-sided rows ``lower <= A u <= upper``
+    (`DenseQP.pairs`): two-sided row ``t`` is ``G`` row ``up[t]`` (``A[t] = G[up[t]]``) and,
+    where ``has_lo[t]``, also ``G`` row ``lo[t]`` (``G[lo[t]] = -A[t]``, ``lower[t] =
+    -h[lo[t]]``); the pairs' blocks come first, in order, then the unpaired rows."""
+
+    up: Array
+    lo: Array
+    has_lo: Array
+    #: for every ``G`` row, its two-sided row
+    two_of: Array
+
+    @property
+    def m(self) -> int:
+        """The number of two-sided rows."""
+        return len(self.up)
+
+    @staticmethod
+    def of(m_ineq: int, pairs: list[tuple[slice, slice]]) -> RowLayout:
+        used = np.zeros(m_ineq, dtype=bool)
+        upper, lower = [], []
+        for up, lo in pairs:
+            used[up] = used[lo] = True
+            upper.append(np.arange(up.start, up.stop))
+            lower.append(np.arange(lo.start, lo.stop))
+        single = np.flatnonzero(~used)
+        upper.append(single)
+        lower.append(np.full(len(single), -1))
+        up, lo = np.concatenate(upper), np.concatenate(lower)
+        two_of = np.empty(m_ineq, dtype=np.intp)
+        two_of[up] = np.arange(len(up))
+        has_lo = lo >= 0
+        two_of[lo[has_lo]] = np.flatnonzero(has_lo)
+        return RowLayout(up, lo, has_lo, two_of)
+
+
 class DenseQP:
     """``min ||W u + w||^2  s.t.  G u <= h,  E u = e``, compiled once in CVXPY.
 
-    The numpy data (`set`) are the QP; the CVXPY problem (`problem`, `variables`) is built
-    from them when first asked for.
+    The numpy data (`set` or `set_two_sided`) are the QP; the CVXPY problem (`problem`,
+    `variables`) is built from them when first asked for. The inequalities have two
+    equivalent forms: stacked, ``G u <= h`` (`stacked`, CVXPY's), and two-sided,
+    ``lower <= A u <= upper`` (`two_sided`, a direct solver's: half the rows where ``G``
+    holds rows in pairs ``a``, ``-a``, `pairs`); either is given, the other follows exactly
+    (a negation) when asked for.
 
     Parameters
     ----------
     n : int
         Number of decision variables.
     m_ineq, m_eq : int
-        Number of inequality and equality rows.
+        Number of inequality and equality rows (``G`` rows).
     """
 
     def __init__(self, n: int, m_ineq: int, m_eq: int):
         self.n, self.m_ineq, self.m_eq = n, m_ineq, m_eq
         self._problem: Any = None
-        self.data: dict[str, Array] = {}
+        self.data: dict[str, Any] = {}
         #: (upper, lower) row blocks of G with G[lower] = -G[upper]: two-sided rows
         self.pairs: list[tuple[slice, slice]] = []
+        self._layout: RowLayout | None = None
+        self._rows: tuple[Array, Array, Array] | None = None
         self._loaded = True
         #: the answer of a direct solver (None: read the CVXPY variable)
         self.direct_solution: Array | None = None
@@ -247,6 +295,13 @@ class DenseQP:
     def variables(self) -> list[cp.Variable]:
         return [self.problem.dense_qp.u]  # `problem` builds the variable on first use
 
+    @property
+    def layout(self) -> RowLayout:
+        """The two-sided rows of `pairs` (built once: the pairs are fixed)."""
+        if self._layout is None or len(self._layout.two_of) != self.m_ineq:
+            self._layout = RowLayout.of(self.m_ineq, self.pairs)
+        return self._layout
+
     def set(self, Hq: Array, g: Array, c: float, G: Array, h: Array,
             E: Array | None = None, e: Array | None = None) -> None:
         """Set the QP ``min u^T Hq u + 2 g^T u + c  s.t.  G u <= h, E u = e``.
@@ -255,8 +310,45 @@ class DenseQP:
         written from them when the problem is solved through CVXPY (`load_parameters`).
         """
         self.data = {"Hq": Hq, "g": g, "c": c, "G": G, "h": h, "E": E, "e": e}
+        self._rows = None
         self._loaded = False
         self.direct_solution = None
+
+    def set_two_sided(self, Hq: Array, g: Array, c: float, A: Array, upper: Array,
+                      lower: Array, E: Array | None = None, e: Array | None = None) -> None:
+        """`set` with the inequalities as the two-sided rows ``lower <= A u <= upper`` of
+        `layout` (``lower = NO_LOWER``: none), written by the caller in that order."""
+        self.data = {"Hq": Hq, "g": g, "c": c, "G": None, "h": None, "E": E, "e": e}
+        self._rows = (A, upper, lower)
+        self._loaded = False
+        self.direct_solution = None
+
+    def stacked(self) -> tuple[Array, Array]:
+        """``G``, ``h`` of ``G u <= h`` (from the two-sided rows when so given: the lower
+        rows negated, in `pairs`' places)."""
+        d = self.data
+        if d["G"] is None:
+            A, upper, lower = self._rows
+            lay = self.layout
+            G = np.empty((self.m_ineq, self.n))
+            h = np.empty(self.m_ineq)
+            G[lay.up], h[lay.up] = A, upper
+            lo = lay.lo[lay.has_lo]
+            G[lo] = -A[lay.has_lo]
+            h[lo] = -lower[lay.has_lo]
+            d["G"], d["h"] = G, h
+        return d["G"], d["h"]
+
+    def two_sided(self) -> tuple[Array, Array, Array]:
+        """``A``, ``upper``, ``lower`` of the rows ``lower <= A u <= upper`` (`layout`; from
+        ``G u <= h`` when so given)."""
+        if self._rows is None:
+            G, h = self.data["G"], self.data["h"]
+            lay = self.layout
+            lower = np.full(lay.m, NO_LOWER)
+            lower[lay.has_lo] = -h[lay.lo[lay.has_lo]]
+            self._rows = (G[lay.up], h[lay.up], lower)
+        return self._rows
 
     def load_parameters(self) -> None:
         """Write the data into CVXPY's parameters: ``||W u + w||^2`` with ``W^T W = Hq`` (a
@@ -266,9 +358,10 @@ class DenseQP:
         from auvctl.controller.solve import set_parameter
 
         d = self.data
+        G, h = self.stacked()
         W = _chol_upper(d["Hq"])
         w = np.linalg.solve(W.T, d["g"])
-        for param, value in ((self.W, W), (self.w, w), (self.G, d["G"]), (self.h, d["h"])):
+        for param, value in ((self.W, W), (self.w, w), (self.G, G), (self.h, h)):
             set_parameter(param, value)
         if self.m_eq:
             set_parameter(self.E, d["E"])
@@ -308,13 +401,13 @@ class _CondensedBase:
         edges = np.cumsum([0, 6 * Nu, 6 * Nu, 3 * N, 3 * N, N, N])
         self.qp.pairs = [(slice(edges[b], edges[b + 1]), slice(edges[b + 1], edges[b + 2]))
                          for b in (0, 2, 4)]
-        # `_bounds_into`'s buffers (the shapes are fixed): the input rows [T; -T] once,
-        # the rows of the states and the right-hand sides each step
-        self._edges = [int(v) for v in edges]
-        self._G = np.zeros((n_ineq, 6 * Nu))
-        self._h = np.zeros(n_ineq)
-        self._G[edges[0]:edges[1]] = self.pred.T
-        self._G[edges[1]:edges[2]] = -self.pred.T
+        # `_rows_into`'s buffers (the shapes are fixed), the two-sided rows in `pairs`'
+        # order: the input rows T once, the rows of the states and the bounds each step
+        m_two = 6 * Nu + 3 * N + N + n_extra_ineq
+        self._A = np.zeros((m_two, 6 * Nu))
+        self._upper = np.zeros(m_two)
+        self._lower = np.full(m_two, NO_LOWER)
+        self._A[:6 * Nu] = self.pred.T
         self._tau_bound2 = self.tau_bound_t.reshape(Nu, 6)
         self._vmax2 = self.vmax_t.reshape(N, 3)
 
@@ -338,26 +431,27 @@ class _CondensedBase:
              th - ft, th + ft]
         return G, h
 
-    def _bounds_into(self, tau_prev: Array) -> tuple[Array, Array]:
-        """`_bounds` stacked, written into the problem's buffers (its first rows; the
-        numbers of `_bounds`): ``G``, ``h`` of all ``G u <= h`` rows."""
-        p, N, n = self.pred, self.N, 6 * self.Nu
-        e, G, h = self._edges, self._G, self._h
+    def _rows_into(self, tau_prev: Array) -> tuple[Array, Array, Array]:
+        """`_bounds` as two-sided rows ``lower <= A u <= upper`` (`DenseQP.layout`'s order:
+        inputs, velocities, pitch; the numbers of `_bounds`, the lower ones negated),
+        written into the problem's buffers; the rows after them are the caller's."""
+        p, N, Nu, n = self.pred, self.N, self.Nu, 6 * self.Nu
+        A, up, lo = self._A, self._upper, self._lower
+        v, t, end = 6 * Nu, 6 * Nu + 3 * N, 6 * Nu + 4 * N
         tp = np.asarray(tau_prev, dtype=float) / p.tau_scale
-        np.subtract(self._tau_bound2, tp, out=h[e[0]:e[1]].reshape(self.Nu, 6))
-        np.add(self._tau_bound2, tp, out=h[e[1]:e[2]].reshape(self.Nu, 6))
+        np.subtract(self._tau_bound2, tp, out=up[:v].reshape(Nu, 6))
+        np.add(self._tau_bound2, tp, out=lo[:v].reshape(Nu, 6))
         Gx3 = p.Gx.reshape(N, 12, n)
-        G[e[2]:e[3]].reshape(N, 3, n)[...] = Gx3[:, 6:9]
-        np.negative(G[e[2]:e[3]], out=G[e[3]:e[4]])
-        G[e[4]:e[5]] = Gx3[:, 4]
-        np.negative(G[e[4]:e[5]], out=G[e[5]:e[6]])
+        A[v:t].reshape(N, 3, n)[...] = Gx3[:, 6:9]
+        A[t:end] = Gx3[:, 4]
         fv = p.X_free[:, 6:9]
-        np.subtract(self._vmax2, fv, out=h[e[2]:e[3]].reshape(N, 3))
-        np.add(self._vmax2, fv, out=h[e[3]:e[4]].reshape(N, 3))
+        np.subtract(self._vmax2, fv, out=up[v:t].reshape(N, 3))
+        np.add(self._vmax2, fv, out=lo[v:t].reshape(N, 3))
         th, ft = self.limits.theta_max, p.X_free[:, 4]
-        np.subtract(th, ft, out=h[e[4]:e[5]])
-        np.add(th, ft, out=h[e[5]:e[6]])
-        return G, h
+        np.subtract(th, ft, out=up[t:end])
+        np.add(th, ft, out=lo[t:end])
+        np.negative(lo[:end], out=lo[:end])
+        return A, up, lo
 
     def _terminal_velocity(self) -> tuple[Array, Array]:
         """``Delta nu(k+N|k) = 0`` as ``E u = e``, imposed as the equivalent
@@ -416,17 +510,17 @@ class CondensedGovernor(_CondensedBase):
         self._predict(model, x, x_prev, schedule)
         GN, fN = p.rows("x", self.N - 1, slice(0, 6))
         self._GN, self._fN = GN, fN
-        G, h = self._bounds_into(tau_prev)
-        row = self._edges[-1]
-        for i, sign, b in self.box_rows:
-            np.multiply(sign, GN[i], out=G[row])
-            h[row] = b - sign * fN[i]
+        A, up, lo = self._rows_into(tau_prev)
+        row = 6 * self.Nu + 4 * self.N
+        for i, sign, b in self.box_rows:  # one-sided rows, after the two-sided ones
+            np.multiply(sign, GN[i], out=A[row])
+            up[row] = b - sign * fN[i]
             row += 1
         # ||L^T (f_N + G_N u - y_d)||^2 + eps ||u||^2
         M = self.LP_T @ GN
         c = self.LP_T @ (fN - y_d)
         E, e = self._terminal_velocity()
-        self.qp.set(M.T @ M + self.reg, M.T @ c, float(c @ c), G, h, E, e)
+        self.qp.set_two_sided(M.T @ M + self.reg, M.T @ c, float(c @ c), A, up, lo, E, e)
 
     def reference(self) -> Array:
         """``r(k) = y(k+N|k)`` of the solution."""
@@ -468,11 +562,12 @@ class CondensedMPC(_CondensedBase):
         # blkdiag(Q, ..., Q) applied stage by stage
         QG = np.matmul(Q, Gy.reshape(N - 1, 6, n)).reshape(-1, n)
         Qe = ey @ Q.T
-        G, h = self._bounds_into(tau_prev)
+        A, up, lo = self._rows_into(tau_prev)
         GN, fN = p.rows("x", N - 1, slice(0, 6))
         Ev, ev = self._terminal_velocity()
-        self.qp.set(Gy.T @ QG + self.Rbar, QG.T @ ey.ravel(), float(np.sum(Qe * ey)),
-                    G, h, np.vstack((GN, Ev)), np.concatenate((r - fN, ev)))
+        self.qp.set_two_sided(Gy.T @ QG + self.Rbar, QG.T @ ey.ravel(),
+                              float(np.sum(Qe * ey)), A, up, lo, np.vstack((GN, Ev)),
+                              np.concatenate((r - fN, ev)))
 
     def objective(self) -> float:
         """The cost (21) of the solution."""

@@ -76,70 +76,49 @@ class DirectDAQP:
         self.screen = screen
 
     @staticmethod
-    def _layout(qp) -> dict[str, Any]:
-        """The QP's two-sided row layout (built once per QP shape): for two-sided row
-        ``t``, the ``G`` row of its upper bound and whether it has a lower one (and which),
-        and for every ``G`` row its two-sided row."""
-        d, ws = qp.data, qp.workspace
-        G = d["G"]
-        m_e = 0 if d["E"] is None else len(d["e"])
-        if ws.get("shape") == (G.shape, m_e):
-            return ws
-        ws.clear()
-        ws["shape"] = (G.shape, m_e)
-        used = np.zeros(len(G), dtype=bool)
-        upper, lower = [], []
-        for up, lo in qp.pairs:
-            used[up] = used[lo] = True
-            upper.append(np.arange(up.start, up.stop))
-            lower.append(np.arange(lo.start, lo.stop))
-        single = np.flatnonzero(~used)
-        upper.append(single)
-        lower.append(np.full(len(single), -1))
-        ws["up"], lo = np.concatenate(upper), np.concatenate(lower)
-        m_i = len(ws["up"])
-        two_of = np.empty(len(G), dtype=np.intp)
-        two_of[ws["up"]] = np.arange(m_i)
-        has_lo = lo >= 0
-        two_of[lo[has_lo]] = np.flatnonzero(has_lo)
-        ws["two_of"], ws["has_lo"], ws["m_i"], ws["m_e"] = two_of, has_lo, m_i, m_e
-        ws["lo_safe"] = np.where(has_lo, lo, 0)  # a valid index where there is no lower row
-        # the last solve's active set: two-sided row -> sense flag (0: inactive)
-        ws["warm"] = np.zeros(m_i, dtype=np.int32)
-        return ws
+    def _warm(qp: DenseQP) -> Array:
+        """The QP's last active set: two-sided row -> sense flag (0: inactive)."""
+        ws, m = qp.workspace, qp.layout.m
+        warm = ws.get("warm")
+        if warm is None or len(warm) != m:
+            warm = ws["warm"] = np.zeros(m, dtype=np.int32)
+        return warm
 
-    def _arrays(self, qp, rows: Array) -> tuple[Array, Array, Array, Array]:
+    def _arrays(self, qp: DenseQP, rows: Array, warm: Array
+                ) -> tuple[Array, Array, Array, Array]:
         """DAQP's ``A``, upper and lower bounds and sense flags for two-sided ``rows``
         followed by the equalities."""
-        d, ws = qp.data, qp.workspace
-        G, h = d["G"], d["h"]
-        up = ws["up"][rows]
-        m_e = ws["m_e"]
-        A = np.empty((len(rows) + m_e, qp.n))
-        np.take(G, up, axis=0, out=A[:len(rows)])
-        upper = np.empty(len(rows) + m_e)
-        lower = np.empty(len(rows) + m_e)
-        np.take(h, up, out=upper[:len(rows)])
-        lower[:len(rows)] = np.where(ws["has_lo"][rows], -h[ws["lo_safe"][rows]], -1e30)
-        sense = np.empty(len(rows) + m_e, dtype=np.int32)
-        sense[:len(rows)] = ws["warm"][rows] if self.warm_start else self._INEQ
+        A2, upper2, lower2 = qp.two_sided()
+        d = qp.data
+        k, m_e = len(rows), qp.m_eq
+        A = np.empty((k + m_e, qp.n))
+        upper = np.empty(k + m_e)
+        lower = np.empty(k + m_e)
+        sense = np.empty(k + m_e, dtype=np.int32)
+        np.take(A2, rows, axis=0, out=A[:k])
+        np.take(upper2, rows, out=upper[:k])
+        np.take(lower2, rows, out=lower[:k])
+        if self.warm_start:
+            np.take(warm, rows, out=sense[:k])
+        else:
+            sense[:k] = self._INEQ
         if m_e:
-            A[len(rows):] = d["E"]
-            upper[len(rows):] = d["e"]
-            lower[len(rows):] = d["e"]
-            sense[len(rows):] = self._EQ
+            A[k:] = d["E"]
+            upper[k:] = d["e"]
+            lower[k:] = d["e"]
+            sense[k:] = self._EQ
         return A, upper, lower, sense
 
-    def _violated(self, qp, u: Array, rows: Array) -> Array:
-        """Two-sided rows outside ``rows`` whose bound ``u`` exceeds (see `SCREEN_TOL`)."""
-        d, ws = qp.data, qp.workspace
-        h = d["h"]
-        excess = d["G"] @ u - h
-        bad = np.flatnonzero(excess > self.SCREEN_TOL * np.maximum(1.0, np.abs(h)))
+    def _violated(self, qp: DenseQP, u: Array, rows: Array) -> Array:
+        """Two-sided rows outside ``rows`` whose bounds ``u`` exceeds (see `SCREEN_TOL`)."""
+        A, upper, lower = qp.two_sided()
+        Au = A @ u
+        tol = self.SCREEN_TOL
+        bad = np.flatnonzero((Au - upper > tol * np.maximum(1.0, np.abs(upper)))
+                             | (lower - Au > tol * np.maximum(1.0, np.abs(lower))))
         if not len(bad):
             return bad
-        new = np.unique(ws["two_of"][bad])
-        return new[~np.isin(new, rows)]
+        return bad[~np.isin(bad, rows)]
 
     def __call__(self, problem: DenseQP | Any, variables: Any = None,
                  options: dict[str, Any] | None = None) -> SolveRecord:
@@ -154,21 +133,21 @@ class DirectDAQP:
         d = qp.data
         settings = self.options if options is None else {**self.options, **options}
         try:
-            ws = self._layout(qp)
-            everything = np.arange(ws["m_i"])
-            rows = np.flatnonzero(ws["warm"]) if self.screen else everything
+            warm = self._warm(qp)
+            m_i = len(warm)
+            rows = np.flatnonzero(warm) if self.screen else np.arange(m_i)
             H2, g2 = 2.0 * d["Hq"], 2.0 * d["g"]
             iters = 0
             while True:
-                A, upper, lower, sense = self._arrays(qp, rows)
+                A, upper, lower, sense = self._arrays(qp, rows, warm)
                 u, fval, exitflag, info = self._daqp.solve(H2, g2, A, upper, lower, sense,
                                                            **settings)
                 iters += int(info.get("iterations", 0)) if isinstance(info, dict) else 0
                 ok = exitflag >= 1 and np.all(np.isfinite(u))
-                if len(rows) == ws["m_i"] or (not ok and exitflag == -1):
+                if len(rows) == m_i or (not ok and exitflag == -1):
                     break  # all rows, or a subset already infeasible
                 if not ok:
-                    rows = everything  # a reduced solve that failed otherwise: all rows
+                    rows = np.arange(m_i)  # a reduced solve that failed otherwise: all rows
                     continue
                 new = self._violated(qp, u, rows)
                 if not len(new):
@@ -180,7 +159,6 @@ class DirectDAQP:
         elapsed = time.perf_counter() - t0
         # DAQP's exit flags: 1 optimal, 2 soft optimal; <= 0 infeasible, limits, errors
         message = ""
-        warm = ws["warm"]
         warm[:] = self._INEQ
         if ok:
             qp.direct_solution = u
