@@ -443,3 +443,77 @@ def test_the_fast_controller_switches_to_the_kernels_after_its_first_steps():
     c = build_controller(long.scenario, parts.vehicle, parts.reference)
     assert c.kernels_after == 0
     assert c.mpc.pred.kernel is not None and c._rollout_kernel is not None
+
+
+def _same_qp(ref, fast) -> None:
+    """Two `DenseQP`s hold the same problem to rounding (1e-12 of each array's size)."""
+    for key in ("Hq", "g", "E", "e"):
+        a, b = ref.data[key], fast.data[key]
+        np.testing.assert_allclose(b, a, rtol=0, atol=1e-12 * max(1.0, np.abs(a).max()))
+    assert fast.data["c"] == pytest.approx(ref.data["c"], rel=1e-12, abs=1e-12)
+    for a, b in zip(ref.two_sided(), fast.two_sided(), strict=True):
+        np.testing.assert_allclose(b, a, rtol=0, atol=1e-12 * max(1.0, np.abs(a).max()))
+
+
+def test_compiled_qp_data_match_the_numpy_updates(compiled):
+    """`mpc_data` and `gov_data` write the QPs that `CondensedMPC.update` and
+    `CondensedGovernor.update` write in numpy: with and without preview, Q1 and Q2, a
+    weight matrix with off-diagonal terms, and a workspace box with open sides."""
+    _, ks = compiled
+    s, vehicle, limits, w = _setup()
+    N, Nu = s.controller.N, s.controller.Nu
+    Bnu = TS * vehicle.M_inv
+    boxed = replace(limits.tightened(0.01), box_lo=np.array([-50.0, -np.inf, -200.0]),
+                    box_hi=np.array([50.0, 40.0, np.inf]))
+    Q1 = w.Q1 + 0.1 * np.abs(w.Q1).max() * (np.eye(6, k=1) + np.eye(6, k=-1))  # not diagonal
+    pair = [CondensedMPC(N, Nu, Bnu, limits, Q1, w.Q2, w.R) for _ in range(2)]
+    govs = [CondensedGovernor(N, Nu, Bnu, boxed, w.P) for _ in range(2)]
+    pair[1].kernel, govs[1].kernel = ks[3], ks[4]
+    rng = np.random.default_rng(5)
+    for i, (x, xp) in enumerate(_states(12, seed=5)):
+        model = lpv_model(vehicle, x, TS)
+        tau_prev = rng.normal(0, 100, 6)
+        r = x[:6] + rng.normal(0, 0.5, 6)
+        refs = x[:6] + rng.normal(0, 0.5, (N - 1, 6)) if i % 2 else None
+        for m in pair:
+            m.update(model, x, xp, tau_prev, r, use_Q2=bool(i % 3 == 0), stage_refs=refs)
+        _same_qp(pair[0].qp, pair[1].qp)
+        for g in govs:
+            g.update(model, x, xp, tau_prev, r)
+        _same_qp(govs[0].qp, govs[1].qp)
+
+
+def test_compiled_lpv_model_matches_the_numpy_one_and_proves_ad_regular(compiled):
+    """The compiled eq. (16) is `lpv_model` to rounding; where it calls ``Ad`` far from
+    singular, its smallest singular value is above AD_SIGMA_MIN, and it says so on the
+    Case 1 states (smallest singular value 0.07-0.15 there), not on a singular ``Ad``."""
+    fk, ks = compiled
+    from auvctl.controller.lpv import AD_SIGMA_MIN
+
+    _, vehicle, _, _ = _setup()
+    Bnu = TS * vehicle.M_inv
+    proven = 0
+    for x, _ in _states(40, seed=6):
+        ref = lpv_model(vehicle, x, TS)
+        fast, far = fk.frozen_model(ks[5], vehicle, x, TS, Bnu)
+        for key in ("TsJ1", "TsJ2", "Ad", "Bnu"):
+            a, b = getattr(ref, key), getattr(fast, key)
+            np.testing.assert_allclose(b, a, rtol=0, atol=1e-13 * max(1.0, np.abs(a).max()))
+        sigma = np.linalg.svd(ref.Ad, compute_uv=False)[-1]
+        if far:
+            assert sigma > AD_SIGMA_MIN
+            proven += 1
+        else:  # it may only fail to prove it near the threshold, or below
+            assert sigma < 10 * AD_SIGMA_MIN, sigma
+    assert proven == 40
+    # a vehicle whose Ad is (nearly) singular at u = 1 m/s: its surge damping chosen so
+    # that Ts (M^-1)_uu |X_uu| |u| = 1 cancels Ad's (0, 0) entry; the SVD confirms it
+    x = np.zeros(12)
+    x[6] = 1.0
+    D = vehicle.D_coef.copy()
+    D[0, 0] = -1.0 / (TS * vehicle.M_inv[0, 0])
+    odd = replace(vehicle, D_coef=D)
+    ref = lpv_model(odd, x, TS)
+    assert np.linalg.svd(ref.Ad, compute_uv=False)[-1] < AD_SIGMA_MIN
+    _, far = fk.frozen_model(ks[5], odd, x, TS, Bnu)
+    assert not far

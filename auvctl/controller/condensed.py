@@ -410,6 +410,11 @@ class _CondensedBase:
         self._A[:6 * Nu] = self.pred.T
         self._tau_bound2 = self.tau_bound_t.reshape(Nu, 6)
         self._vmax2 = self.vmax_t.reshape(N, 3)
+        #: the compiled `update` (`auvctl.controller.fast_kernel`), None: numpy
+        self.kernel = None
+        n = 6 * Nu
+        self._H, self._g = np.empty((n, n)), np.empty(n)
+        self._E, self._e = np.empty((n_eq, n)), np.empty(n_eq)
 
     def _predict(self, model: LPVModel, x: Array, x_prev: Array,
                  schedule: StageSchedule | None) -> None:
@@ -502,6 +507,11 @@ class CondensedGovernor(_CondensedBase):
         # eps ||Delta tau / tau_max||^2 with this problem's (tightened) tau_max, whatever
         # the shared prediction's scaling: the same QP as with its own prediction
         self.reg = eps * np.diag(self.tau_bound_t ** -2)
+        # the box rows as the compiled update takes them, and its scratch
+        self._box = (np.array([i for i, _, _ in self.box_rows], dtype=np.int64),
+                     np.array([sg for _, sg, _ in self.box_rows], dtype=float),
+                     np.array([b for _, _, b in self.box_rows], dtype=float))
+        self._M = np.empty((6, 6 * Nu))
 
     def update(self, model: LPVModel, x: Array, x_prev: Array, tau_prev: Array,
                y_d: Array, schedule: StageSchedule | None = None) -> None:
@@ -510,6 +520,15 @@ class CondensedGovernor(_CondensedBase):
         self._predict(model, x, x_prev, schedule)
         GN, fN = p.rows("x", self.N - 1, slice(0, 6))
         self._GN, self._fN = GN, fN
+        if self.kernel is not None:
+            H, g, E, e = self._H, self._g, self._E, self._e
+            c = self.kernel(p.Gx, p.X_free, p.Gdx, p.DX_free, self.N, self.Nu, self.LP_T,
+                            self.reg, np.asarray(y_d, dtype=float), *self._box,
+                            self._tau_bound2, np.asarray(tau_prev, dtype=float), p.tau_scale,
+                            self._vmax2, float(self.limits.theta_max), self._M, H, g,
+                            self._A, self._upper, self._lower, E, e)
+            self.qp.set_two_sided(H, g, float(c), self._A, self._upper, self._lower, E, e)
+            return
         A, up, lo = self._rows_into(tau_prev)
         row = 6 * self.Nu + 4 * self.N
         for i, sign, b in self.box_rows:  # one-sided rows, after the two-sided ones
@@ -544,6 +563,11 @@ class CondensedMPC(_CondensedBase):
         self.Q2 = 0.5 * (Q2 + Q2.T) / self.cost_scale
         Ds = np.diag(self.pred.tau_scale)
         self.Rbar = np.kron(np.eye(Nu), Ds @ (0.5 * (R + R.T)) @ Ds) / self.cost_scale
+        # the compiled update's scratch (`_mpc_data`)
+        self._Y = np.empty((6 * (N - 1), 6 * Nu))
+        self._QY = np.empty((6 * (N - 1), 6 * Nu))
+        self._ey = np.empty(6 * (N - 1))
+        self._no_refs = np.empty((0, 6))
 
     def update(self, model: LPVModel, x: Array, x_prev: Array, tau_prev: Array, r: Array,
                use_Q2: bool, stage_refs: Array | None = None,
@@ -555,6 +579,16 @@ class CondensedMPC(_CondensedBase):
         p = self.pred
         self._predict(model, x, x_prev, schedule)
         N = self.N
+        if self.kernel is not None:
+            H, g, E, e = self._H, self._g, self._E, self._e
+            refs = self._no_refs if stage_refs is None else np.asarray(stage_refs, float)
+            c = self.kernel(p.Gx, p.X_free, p.Gdx, p.DX_free, N, self.Nu, Q, self.Rbar,
+                            refs, np.asarray(r, dtype=float), self._tau_bound2,
+                            np.asarray(tau_prev, dtype=float), p.tau_scale, self._vmax2,
+                            float(self.limits.theta_max), self._Y, self._QY, self._ey, H, g,
+                            self._A, self._upper, self._lower, E, e)
+            self.qp.set_two_sided(H, g, float(c), self._A, self._upper, self._lower, E, e)
+            return
         Gy, fy = p.rows("x", slice(0, N - 1), slice(0, 6))
         n = Gy.shape[1]
         # y(k+j|k) - r (or y^d(k+j)) stage by stage, broadcast rather than tiled

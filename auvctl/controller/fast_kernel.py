@@ -1,12 +1,18 @@
 """The fast path's per-step arithmetic compiled with numba (``solver.interface = "direct"``).
 
-Two kernels, each a loop version of a numpy reference that stays the definition:
+Kernels, each a loop version of a numpy reference that stays the definition:
 
 - `predict`: `auvctl.controller.condensed.CondensedPrediction.update` (the free response
   and the block-Toeplitz ``Gamma`` of the frozen model), into the same buffers;
 - `rollout`: `auvctl.controller.lpv.stage_rollout` of a frozen schedule, and `check`:
   the figures of the rollout check of a plan on it (`auvctl.controller.lpv.check_plan`,
-  its verdict by the same `auvctl.controller.lpv.plan_violations`).
+  its verdict by the same `auvctl.controller.lpv.plan_violations`);
+- `lpv`: `auvctl.controller.lpv.lpv_model`'s blocks, and a proof that ``Ad`` is far
+  from singular that spares `auvctl.controller.lpv.ad_message` its SVD where it holds;
+- `mpc_data` and `gov_data`: the QPs' numbers that `CondensedMPC.update` and
+  `CondensedGovernor.update` compute from a prediction (the Hessian, the linear term, the
+  two-sided rows and the equalities), in one call instead of some thirty numpy ones; the
+  Hessian's large product stays BLAS's (``np.dot``).
 
 The sums run in another order than numpy's BLAS products (the powers of ``Ad`` by
 repeated products instead of squaring), so the numbers agree with the reference to
@@ -19,6 +25,9 @@ numpy reference.
 """
 
 from __future__ import annotations
+
+import math
+from typing import Any
 
 import numpy as np
 
@@ -176,17 +185,229 @@ def _check(Ad, TsJ1, TsJ2, Bnu, x, x_prev, plan, N, tau_prev, tau_max, vmax, the
         out[3], out[4], out[5] = miss, dnu, outside
 
 
+def _lpv(x, Ts, M, Minv, Dcoef, sigma2, TsJ1, TsJ2, Ad
+         ):  # pragma: no cover - compiled (tested against numpy)
+    """`auvctl.controller.lpv.lpv_model`'s blocks into ``TsJ1``, ``TsJ2``, ``Ad``, the
+    formulas of `auvctl.vehicle.Vehicle.coriolis`, ``damping`` and of
+    `auvctl.kinematics`. Returns whether ``Ad`` provably has no singular value below
+    ``sqrt(sigma2)``: the Cholesky factorisation of ``Ad^T Ad - sigma2 I`` exists (a
+    6x6 one, in place of `ad_message`'s SVD on the steps where it succeeds)."""
+    phi, theta, psi = x[3], x[4], x[5]
+    cf, sf = math.cos(phi), math.sin(phi)
+    ct, st = math.cos(theta), math.sin(theta)
+    cp, sp = math.cos(psi), math.sin(psi)
+    tt = math.tan(theta)
+    TsJ1[0, 0], TsJ1[0, 1], TsJ1[0, 2] = Ts * (cp * ct), Ts * (-sp * cf + cp * st * sf), \
+        Ts * (sp * sf + cp * cf * st)
+    TsJ1[1, 0], TsJ1[1, 1], TsJ1[1, 2] = Ts * (sp * ct), Ts * (cp * cf + sf * st * sp), \
+        Ts * (-cp * sf + st * sp * cf)
+    TsJ1[2, 0], TsJ1[2, 1], TsJ1[2, 2] = Ts * -st, Ts * (ct * sf), Ts * (ct * cf)
+    TsJ2[0, 0], TsJ2[0, 1], TsJ2[0, 2] = Ts * 1.0, Ts * (sf * tt), Ts * (cf * tt)
+    TsJ2[1, 0], TsJ2[1, 1], TsJ2[1, 2] = Ts * 0.0, Ts * cf, Ts * -sf
+    TsJ2[2, 0], TsJ2[2, 1], TsJ2[2, 2] = Ts * 0.0, Ts * (sf / ct), Ts * (cf / ct)
+    # C(nu) + D(nu): C's blocks -S(M11 nu1 + M12 nu2), -S(M21 nu1 + M22 nu2); D = -Dcoef |nu|
+    a = np.zeros(6)
+    for i in range(6):
+        acc = 0.0
+        for j in range(6):
+            acc += M[i, j] * x[6 + j]
+        a[i] = acc
+    CD = np.zeros((6, 6))
+    for blk in range(3):  # (rows, cols, a-part) of the three -S(.) blocks
+        r0 = 0 if blk == 0 else 3
+        c0 = 0 if blk == 1 else 3
+        o = 3 if blk == 2 else 0
+        CD[r0 + 0, c0 + 1] = a[o + 2]
+        CD[r0 + 0, c0 + 2] = -a[o + 1]
+        CD[r0 + 1, c0 + 0] = -a[o + 2]
+        CD[r0 + 1, c0 + 2] = a[o + 0]
+        CD[r0 + 2, c0 + 0] = a[o + 1]
+        CD[r0 + 2, c0 + 1] = -a[o + 0]
+    for i in range(6):
+        for j in range(6):
+            CD[i, j] = CD[i, j] + -Dcoef[i, j] * abs(x[6 + j])
+    for i in range(6):
+        for j in range(6):
+            acc = 0.0
+            for k in range(6):
+                acc += Minv[i, k] * CD[k, j]
+            Ad[i, j] = (1.0 if i == j else 0.0) - Ts * acc
+    # Cholesky of Ad^T Ad - sigma2 I: it exists iff every singular value exceeds sqrt(sigma2)
+    L = np.zeros((6, 6))
+    for i in range(6):
+        for j in range(i + 1):
+            acc = 0.0
+            for k in range(6):
+                acc += Ad[k, i] * Ad[k, j]
+            if i == j:
+                acc -= sigma2
+            for k in range(j):
+                acc -= L[i, k] * L[j, k]
+            if i == j:
+                if not acc > 0.0:
+                    return False
+                L[i, i] = math.sqrt(acc)
+            else:
+                L[i, j] = acc / L[j, j]
+    return True
+
+
+def _rows(Gx, X, N, Nu, tau_bound2, tau_prev, tau_scale, vmax2, theta_max, A, up, lo
+          ):  # pragma: no cover - compiled (tested against numpy)
+    """`_CondensedBase._rows_into` from the prediction's ``Gx``, ``X`` (the input rows of
+    ``A`` are constant and written once)."""
+    n = 6 * Nu
+    v = 6 * Nu
+    t = v + 3 * N
+    for i in range(Nu):
+        for d in range(6):
+            tp = tau_prev[d] / tau_scale[d]
+            up[6 * i + d] = tau_bound2[i, d] - tp
+            lo[6 * i + d] = -(tau_bound2[i, d] + tp)
+    for j in range(N):
+        for d in range(3):
+            row = v + 3 * j + d
+            for a in range(n):
+                A[row, a] = Gx[12 * j + 6 + d, a]
+            fv = X[j, 6 + d]
+            up[row] = vmax2[j, d] - fv
+            lo[row] = -(vmax2[j, d] + fv)
+        row = t + j
+        for a in range(n):
+            A[row, a] = Gx[12 * j + 4, a]
+        ft = X[j, 4]
+        up[row] = theta_max - ft
+        lo[row] = -(theta_max + ft)
+
+
+def _terminal(Gx, X, Gdx, DX, N, Nu, r, E, e, first):  # pragma: no cover - compiled
+    """The equality rows from row ``first`` of ``E``, ``e``: with ``r`` (6 entries, else
+    empty) ``y(k+N|k) = r``, then ``Delta nu(k+N_u|k) = 0`` (`_terminal_velocity`)."""
+    n = 6 * Nu
+    row = first
+    if r.shape[0] == 6:
+        for p in range(6):
+            for a in range(n):
+                E[row, a] = Gx[12 * (N - 1) + p, a]
+            e[row] = r[p] - X[N - 1, p]
+            row += 1
+    for p in range(6):
+        for a in range(n):
+            E[row, a] = Gdx[12 * (Nu - 1) + 6 + p, a]
+        e[row] = -DX[Nu - 1, 6 + p]
+        row += 1
+
+
+def _mpc_data(Gx, X, Gdx, DX, N, Nu, Q, Rbar, refs, r, tau_bound2, tau_prev, tau_scale,
+              vmax2, theta_max, Y, QY, ey, H, g, A, up, lo, E, e
+              ):  # pragma: no cover - compiled (tested against numpy)
+    """`CondensedMPC.update`'s numbers from the prediction: ``H``, ``g`` and the returned
+    constant of the cost, the two-sided rows, ``E``, ``e``. ``refs`` (N-1, 6) are the
+    stage references (preview), or empty: ``r`` at every stage. ``Y``, ``QY`` (6(N-1),
+    6Nu) and ``ey`` (6(N-1)) are scratch: the output rows of stages ``1..N-1``, the same
+    weighted by ``Q``, and the output errors."""
+    n = 6 * Nu
+    m = N - 1
+    for j in range(m):
+        for p in range(6):
+            for a in range(n):
+                Y[6 * j + p, a] = Gx[12 * j + p, a]
+            ref = refs[j, p] if refs.shape[0] > 0 else r[p]
+            ey[6 * j + p] = X[j, p] - ref
+    # blkdiag(Q, ..., Q) Y, stage by stage
+    for j in range(m):
+        for p in range(6):
+            for a in range(n):
+                QY[6 * j + p, a] = 0.0
+            for q in range(6):
+                w = Q[p, q]
+                if w == 0.0:
+                    continue  # the paper's weights are diagonal
+                for a in range(n):
+                    QY[6 * j + p, a] += w * Y[6 * j + q, a]
+    H[:, :] = np.dot(Y.T, QY)  # the one large product, BLAS's
+    for a in range(n):
+        for b in range(n):
+            H[a, b] += Rbar[a, b]
+    for a in range(n):
+        acc = 0.0
+        for i in range(6 * m):
+            acc += QY[i, a] * ey[i]
+        g[a] = acc
+    c = 0.0
+    for j in range(m):
+        for p in range(6):
+            qe = 0.0
+            for q in range(6):
+                qe += ey[6 * j + q] * Q[p, q]
+            c += qe * ey[6 * j + p]
+    _rows(Gx, X, N, Nu, tau_bound2, tau_prev, tau_scale, vmax2, theta_max, A, up, lo)
+    _terminal(Gx, X, Gdx, DX, N, Nu, r, E, e, 0)
+    return c
+
+
+def _gov_data(Gx, X, Gdx, DX, N, Nu, LP_T, reg, y_d, box_i, box_sign, box_b, tau_bound2,
+              tau_prev, tau_scale, vmax2, theta_max, M, H, g, A, up, lo, E, e
+              ):  # pragma: no cover - compiled (tested against numpy)
+    """`CondensedGovernor.update`'s numbers from the prediction: ``H``, ``g`` and the
+    returned constant of ``||L^T (f_N + G_N u - y_d)||^2 + eps ||u||^2``, the two-sided
+    rows with the box rows ``box_sign * G_N[box_i] u <= box_b - box_sign * f_N[box_i]``
+    after them, ``E``, ``e``. ``M`` (6, 6Nu) is scratch."""
+    n = 6 * Nu
+    base = 12 * (N - 1)
+    cvec = np.empty(6)
+    for p in range(6):
+        for a in range(n):
+            acc = 0.0
+            for q in range(6):
+                acc += LP_T[p, q] * Gx[base + q, a]
+            M[p, a] = acc
+        acc = 0.0
+        for q in range(6):
+            acc += LP_T[p, q] * (X[N - 1, q] - y_d[q])
+        cvec[p] = acc
+    for a in range(n):
+        for b in range(n):
+            acc = 0.0
+            for p in range(6):
+                acc += M[p, a] * M[p, b]
+            H[a, b] = acc + reg[a, b]
+        acc = 0.0
+        for p in range(6):
+            acc += M[p, a] * cvec[p]
+        g[a] = acc
+    c = 0.0
+    for p in range(6):
+        c += cvec[p] * cvec[p]
+    _rows(Gx, X, N, Nu, tau_bound2, tau_prev, tau_scale, vmax2, theta_max, A, up, lo)
+    row = 6 * Nu + 4 * N
+    for k in range(box_i.shape[0]):
+        i, sign = box_i[k], box_sign[k]
+        for a in range(n):
+            A[row + k, a] = sign * Gx[base + i, a]
+        up[row + k] = box_b[k] - sign * X[N - 1, i]
+    _terminal(Gx, X, Gdx, DX, N, Nu, _NO_R, E, e, 0)
+    return c
+
+
 def _compile() -> tuple:
     """numba-compile both kernels (cached on disk when a cache folder is writable)."""
     import numba
 
     def jit(cache: bool) -> tuple:
-        predict, rollout, excess = (numba.njit(cache=cache, nogil=True)(f)
-                                    for f in (_predict, _rollout, _nanmax_excess))
-        glob = dict(_check.__globals__, _rollout=rollout, _nanmax_excess=excess)
-        check = numba.njit(cache=cache, nogil=True)(
-            type(_check)(_check.__code__, glob, _check.__name__))
-        return predict, rollout, check
+        def compiled(f, **callees):
+            """``f`` compiled, calling the compiled ``callees`` by their names."""
+            if callees:
+                f = type(f)(f.__code__, dict(f.__globals__, **callees), f.__name__)
+            return numba.njit(cache=cache, nogil=True)(f)
+
+        predict, rollout, excess, rows, terminal, lpv = (
+            compiled(f) for f in (_predict, _rollout, _nanmax_excess, _rows, _terminal,
+                                  _lpv))
+        check = compiled(_check, _rollout=rollout, _nanmax_excess=excess)
+        mpc = compiled(_mpc_data, _rows=rows, _terminal=terminal)
+        gov = compiled(_gov_data, _rows=rows, _terminal=terminal)
+        return predict, rollout, check, mpc, gov, lpv
 
     return njit_cached(jit)
 
@@ -195,8 +416,8 @@ _kernels = LazyKernel("the compiled controller kernels", ENV_VAR, _compile, "num
 
 
 def kernels() -> tuple | None:
-    """``(predict, rollout, check)`` compiled, or None when numba is missing or failed, or the
-    numpy reference is asked for (`ENV_VAR`)."""
+    """``(predict, rollout, check, mpc_data, gov_data, lpv)`` compiled, or None when numba
+    is missing or failed, or the numpy reference is asked for (`ENV_VAR`)."""
     return _kernels.get()
 
 
@@ -237,3 +458,32 @@ def check_frozen(kernel, model, x: Array, x_prev: Array, tau_prev: Array, plan: 
 
 
 _NO_R = np.empty(0)
+
+
+def frozen_model(kernel, vehicle, x: Array, Ts: float, Bnu: Array) -> tuple[Any, bool]:
+    """`auvctl.controller.lpv.lpv_model` through ``kernel`` (the sixth of `kernels`).
+
+    Parameters
+    ----------
+    vehicle : Vehicle
+    x : (12,) array
+        The state (m, rad, m/s, rad/s).
+    Ts : float
+        s.
+    Bnu : (6, 6) array
+        ``Ts M^-1`` (the model's constant block, computed once by the caller).
+
+    Returns
+    -------
+    model : LPVModel
+    far_from_singular : bool
+        True when ``Ad`` provably has no singular value below
+        `auvctl.controller.lpv.AD_SIGMA_MIN` (then `ad_message` has nothing to say);
+        False: ask `ad_message`.
+    """
+    from auvctl.controller.lpv import AD_SIGMA_MIN, LPVModel
+
+    TsJ1, TsJ2, Ad = np.empty((3, 3)), np.empty((3, 3)), np.empty((6, 6))
+    ok = kernel(np.asarray(x, dtype=float), float(Ts), vehicle.M, vehicle.M_inv,
+                vehicle.D_coef, AD_SIGMA_MIN ** 2, TsJ1, TsJ2, Ad)
+    return LPVModel(Ts=float(Ts), TsJ1=TsJ1, TsJ2=TsJ2, Ad=Ad, Bnu=Bnu), bool(ok)

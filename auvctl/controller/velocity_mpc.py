@@ -293,7 +293,7 @@ class VelocityFormMPC:
 
             solve = CvxpySolve()
         self.solve = solve
-        Bnu = Ts * vehicle.M_inv
+        self._Bnu = Bnu = Ts * vehicle.M_inv
         self.gov_limits = gov_limits = limits.tightened(governor_margin)
         boxed = bool(np.any(np.isfinite(limits.box_lo)) or np.any(np.isfinite(limits.box_hi)))
         if scheduling not in ("frozen", "predicted"):
@@ -328,6 +328,8 @@ class VelocityFormMPC:
         self.formulation = formulation
         #: the compiled frozen-model rollout check (None: `check_plan` in numpy)
         self._rollout_kernel = None
+        #: the compiled LPV model (None: `lpv_model` in numpy)
+        self._lpv_kernel = None
         self._kernels_pending = kernels and formulation == "condensed"
         self.kernels_after = int(kernels_after)
         self._steps = 0
@@ -427,7 +429,18 @@ class VelocityFormMPC:
         self._kernels_pending = False
         ks = compiled()
         if ks is not None:
-            self.mpc.pred.kernel, _, self._rollout_kernel = ks
+            predict, _, self._rollout_kernel, mpc_data, gov_data, self._lpv_kernel = ks
+            self.mpc.pred.kernel = predict
+            self.mpc.kernel, self.governor.kernel = mpc_data, gov_data
+
+    def _model(self, x: Array):
+        """Eq. (16) at ``x`` (`lpv_model`, or its compiled twin) and whether ``Ad`` is known
+        to be far from singular (then `ad_message` has nothing to say; False: ask it)."""
+        if self._lpv_kernel is None:
+            return lpv_model(self.vehicle, x, self.Ts), False
+        from auvctl.controller.fast_kernel import frozen_model
+
+        return frozen_model(self._lpv_kernel, self.vehicle, x, self.Ts, self._Bnu)
 
     def _check_plan(self, model, x: Array, x_prev: Array, tau_prev: Array, plan: Array,
                     limits: ConstraintSet, r: Array | None,
@@ -533,7 +546,7 @@ class VelocityFormMPC:
         self._steps += 1
         y_d = self.reference.at_step(k)
         _, use_Q2 = select_Q(y_d, self.reference.at_step(k - 1), self.weights)
-        model = lpv_model(self.vehicle, x, self.Ts)
+        model, far_from_singular = self._model(x)
         y_goal, stage_refs = self.horizon_references(k)
         schedule = self.stage_schedule(model, x, x_prev)
         passes = self.scheduling_iterations if schedule is not None else 1
@@ -555,7 +568,7 @@ class VelocityFormMPC:
         self._last_reachable = target is not None and bool(
             np.max(np.abs(np.subtract(r, target))) <= 1e-4)
         self.r_prev = r
-        ad = ad_message(model)
+        ad = "" if far_from_singular else ad_message(model)
         if ad:
             rec_m.note(ad)
         tmax = self.limits.tau_max
