@@ -517,3 +517,35 @@ def test_compiled_lpv_model_matches_the_numpy_one_and_proves_ad_regular(compiled
     assert np.linalg.svd(ref.Ad, compute_uv=False)[-1] < AD_SIGMA_MIN
     _, far = fk.frozen_model(ks[5], odd, x, TS, Bnu)
     assert not far
+
+
+def test_compiled_screening_gives_the_numpy_screenings_answers(compiled, logs):
+    """DirectDAQP with the compiled gather and check of the screened rows: the same
+    rounds and answers as with numpy along Case 1's logged states (the MPC at each
+    state's reachable reference), and the hand-solved box QP without equalities."""
+    _, ks = compiled
+    s, vehicle, limits, w = _setup()
+    N, Nu = s.controller.N, s.controller.Nu
+    mpcs = [CondensedMPC(N, Nu, TS * vehicle.M_inv, limits, w.Q1, w.Q2, w.R)
+            for _ in range(2)]
+    solvers = [DirectDAQP(), DirectDAQP()]
+    solvers[1].use_kernels(*ks[6:8])
+    res = logs["default"]
+    for k in range(1, res.n, 3):
+        x, xp, tau_prev = res.x[k], res.x[k - 1], res.tau[k - 1]
+        model = lpv_model(vehicle, x, TS)
+        recs = []
+        for m, solve in zip(mpcs, solvers, strict=True):
+            m.update(model, x, xp, tau_prev, res.reachable[k], use_Q2=False)
+            recs.append(solve(m.qp))
+        assert recs[0].status == recs[1].status == 0, (k, recs)
+        assert recs[0].iterations == recs[1].iterations
+        np.testing.assert_allclose(mpcs[1].qp.solution, mpcs[0].qp.solution, rtol=0,
+                                   atol=1e-9)
+        np.testing.assert_array_equal(mpcs[1].qp.workspace["warm"],
+                                      mpcs[0].qp.workspace["warm"])
+    c = np.array([3.0, 0.2, -5.0, 1.5])
+    qp = _box_qp(c, np.full(4, -1.0), np.full(4, 1.0))
+    assert solvers[1](qp).status == 0
+    np.testing.assert_allclose(qp.solution, np.clip(c, -1.0, 1.0), atol=1e-12)
+    assert list(qp.workspace["warm"]) == [1, 0, 3, 1]

@@ -74,6 +74,14 @@ class DirectDAQP:
         self.options = dict(options or {})
         self.warm_start = warm_start
         self.screen = screen
+        #: the compiled ``(gather, violations)`` of `auvctl.controller.fast_kernel` (None:
+        #: numpy), given by a controller that has loaded its kernels (`use_kernels`)
+        self.kernels: tuple | None = None
+
+    def use_kernels(self, gather, violations) -> None:
+        """Build DAQP's arrays and check the screened answer with these compiled twins of
+        `_arrays` and `_violated` (`auvctl.controller.fast_kernel`)."""
+        self.kernels = (gather, violations)
 
     @staticmethod
     def _warm(qp: DenseQP) -> Array:
@@ -91,6 +99,19 @@ class DirectDAQP:
         A2, upper2, lower2 = qp.two_sided()
         d = qp.data
         k, m_e = len(rows), qp.m_eq
+        if self.kernels is not None:
+            # into buffers of the largest size; their leading rows are DAQP's arrays
+            ws = qp.workspace
+            buf = ws.get("buffers")
+            if buf is None or len(buf[0]) != len(A2) + m_e:
+                m = len(A2) + m_e
+                buf = ws["buffers"] = (np.empty((m, qp.n)), np.empty(m), np.empty(m),
+                                       np.empty(m, dtype=np.int32))
+            A, upper, lower, sense = (b[:k + m_e] for b in buf)
+            E, e = (d["E"], d["e"]) if m_e else (np.empty((0, qp.n)), np.empty(0))
+            self.kernels[0](A2, upper2, lower2, E, e, rows, warm, self.warm_start, A, upper,
+                            lower, sense)
+            return A, upper, lower, sense
         A = np.empty((k + m_e, qp.n))
         upper = np.empty(k + m_e)
         lower = np.empty(k + m_e)
@@ -112,6 +133,12 @@ class DirectDAQP:
     def _violated(self, qp: DenseQP, u: Array, rows: Array) -> Array:
         """Two-sided rows outside ``rows`` whose bounds ``u`` exceeds (see `SCREEN_TOL`)."""
         A, upper, lower = qp.two_sided()
+        if self.kernels is not None:
+            member = np.zeros(len(A), dtype=np.bool_)
+            member[rows] = True
+            out = np.empty(len(A), dtype=np.intp)
+            count = self.kernels[1](A, upper, lower, u, self.SCREEN_TOL, member, out)
+            return out[:count]
         Au = A @ u
         tol = self.SCREEN_TOL
         bad = np.flatnonzero((Au - upper > tol * np.maximum(1.0, np.abs(upper)))
@@ -152,7 +179,7 @@ class DirectDAQP:
                 new = self._violated(qp, u, rows)
                 if not len(new):
                     break
-                rows = np.union1d(rows, new)
+                rows = np.sort(np.concatenate((rows, new)))  # disjoint: their union
         except DATA_ERRORS as exc:  # DAQP reports its failures as exit flags
             return SolveRecord(status=SolveStatus.ERROR, time=time.perf_counter() - t0,
                                message=f"{type(exc).__name__}: {exc}")

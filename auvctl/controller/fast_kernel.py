@@ -9,6 +9,8 @@ Kernels, each a loop version of a numpy reference that stays the definition:
   its verdict by the same `auvctl.controller.lpv.plan_violations`);
 - `lpv`: `auvctl.controller.lpv.lpv_model`'s blocks, and a proof that ``Ad`` is far
   from singular that spares `auvctl.controller.lpv.ad_message` its SVD where it holds;
+- `gather` and `violations`: DAQP's arrays of the screened rows and the check of the
+  answer against the others (`auvctl.controller.direct.DirectDAQP`);
 - `mpc_data` and `gov_data`: the QPs' numbers that `CondensedMPC.update` and
   `CondensedGovernor.update` compute from a prediction (the Hessian, the linear term, the
   two-sided rows and the equalities), in one call instead of some thirty numpy ones; the
@@ -390,6 +392,46 @@ def _gov_data(Gx, X, Gdx, DX, N, Nu, LP_T, reg, y_d, box_i, box_sign, box_b, tau
     return c
 
 
+def _gather(A2, up2, lo2, E, e, rows, warm, warm_start, A, upper, lower, sense
+            ):  # pragma: no cover - compiled (tested against numpy)
+    """`auvctl.controller.direct.DirectDAQP._arrays`: the two-sided ``rows`` of ``A2``,
+    ``up2``, ``lo2`` and their sense flags (``warm``, or 0), then the equalities."""
+    k = rows.shape[0]
+    n = A2.shape[1]
+    for t in range(k):
+        i = rows[t]
+        for a in range(n):
+            A[t, a] = A2[i, a]
+        upper[t] = up2[i]
+        lower[t] = lo2[i]
+        sense[t] = warm[i] if warm_start else 0
+    for t in range(E.shape[0]):
+        for a in range(n):
+            A[k + t, a] = E[t, a]
+        upper[k + t] = e[t]
+        lower[k + t] = e[t]
+        sense[k + t] = 5
+
+
+def _violations(A2, up2, lo2, u, tol, member, out
+                ):  # pragma: no cover - compiled (tested against numpy)
+    """`auvctl.controller.direct.DirectDAQP._violated`: the rows outside ``member``
+    whose bounds ``u`` exceeds by more than ``tol max(1, |bound|)``, into ``out``; their
+    count."""
+    count = 0
+    for i in range(A2.shape[0]):
+        if member[i]:
+            continue
+        acc = 0.0
+        for a in range(A2.shape[1]):
+            acc += A2[i, a] * u[a]
+        up, lo = up2[i], lo2[i]
+        if acc - up > tol * max(1.0, abs(up)) or lo - acc > tol * max(1.0, abs(lo)):
+            out[count] = i
+            count += 1
+    return count
+
+
 def _compile() -> tuple:
     """numba-compile both kernels (cached on disk when a cache folder is writable)."""
     import numba
@@ -401,13 +443,13 @@ def _compile() -> tuple:
                 f = type(f)(f.__code__, dict(f.__globals__, **callees), f.__name__)
             return numba.njit(cache=cache, nogil=True)(f)
 
-        predict, rollout, excess, rows, terminal, lpv = (
+        predict, rollout, excess, rows, terminal, lpv, gather, violations = (
             compiled(f) for f in (_predict, _rollout, _nanmax_excess, _rows, _terminal,
-                                  _lpv))
+                                  _lpv, _gather, _violations))
         check = compiled(_check, _rollout=rollout, _nanmax_excess=excess)
         mpc = compiled(_mpc_data, _rows=rows, _terminal=terminal)
         gov = compiled(_gov_data, _rows=rows, _terminal=terminal)
-        return predict, rollout, check, mpc, gov, lpv
+        return predict, rollout, check, mpc, gov, lpv, gather, violations
 
     return njit_cached(jit)
 
@@ -416,8 +458,9 @@ _kernels = LazyKernel("the compiled controller kernels", ENV_VAR, _compile, "num
 
 
 def kernels() -> tuple | None:
-    """``(predict, rollout, check, mpc_data, gov_data, lpv)`` compiled, or None when numba
-    is missing or failed, or the numpy reference is asked for (`ENV_VAR`)."""
+    """``(predict, rollout, check, mpc_data, gov_data, lpv, gather, violations)`` compiled,
+    or None when numba is missing or failed, or the numpy reference is asked for
+    (`ENV_VAR`)."""
     return _kernels.get()
 
 

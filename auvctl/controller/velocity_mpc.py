@@ -429,9 +429,11 @@ class VelocityFormMPC:
         self._kernels_pending = False
         ks = compiled()
         if ks is not None:
-            predict, _, self._rollout_kernel, mpc_data, gov_data, self._lpv_kernel = ks
+            predict, _, self._rollout_kernel, mpc_data, gov_data, self._lpv_kernel = ks[:6]
             self.mpc.pred.kernel = predict
             self.mpc.kernel, self.governor.kernel = mpc_data, gov_data
+            if hasattr(self.solve, "use_kernels"):  # DirectDAQP
+                self.solve.use_kernels(*ks[6:8])
 
     def _model(self, x: Array):
         """Eq. (16) at ``x`` (`lpv_model`, or its compiled twin) and whether ``Ad`` is known
