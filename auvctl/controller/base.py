@@ -159,9 +159,11 @@ def apply_increment(tau_prev: Array, dtau: Array, tau_max: Array) -> tuple[Array
 def clip_input(tau: Array, tau_max: Array) -> tuple[Array, Array] | None:
     """``tau`` clipped to ``|tau| <= tau_max`` and the amount added, or None when it exceeds
     the bound by more than `CLIP_TOL` of it (see `apply_increment`)."""
-    if np.any(np.abs(tau) - tau_max > CLIP_TOL * tau_max) or not np.all(np.isfinite(tau)):
+    # one comparison that is False for NaN and infinite entries too (`not <=`), and
+    # clip as minimum(maximum(.)): the same numbers as np.clip, without its wrapper
+    if not (np.abs(tau) - tau_max <= CLIP_TOL * tau_max).all():
         return None
-    out = np.clip(tau, -tau_max, tau_max)
+    out = np.minimum(np.maximum(tau, -tau_max), tau_max)
     return out, out - tau
 
 

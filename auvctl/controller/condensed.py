@@ -97,8 +97,9 @@ class CondensedPrediction:
         ``A^m [a; b] = [a + Ts J sum_{i<m} Ad^i b; Ad^m b]``: only ``Ad`` (6x6) is raised to
         powers, for the input columns and ``Delta nu(k)`` at once.
         """
-        if (self._key is not None and self._key[0] is model
-                and np.array_equal(self._key[1], x) and np.array_equal(self._key[2], x_prev)):
+        key = self._key
+        if (key is not None and key[0] is model and (key[1] == x).all()
+                and (key[2] == x_prev).all()):
             return
         N = self.N
         dx = x - x_prev

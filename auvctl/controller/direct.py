@@ -170,7 +170,7 @@ class DirectDAQP:
                 u, fval, exitflag, info = self._daqp.solve(H2, g2, A, upper, lower, sense,
                                                            **settings)
                 iters += int(info.get("iterations", 0)) if isinstance(info, dict) else 0
-                ok = exitflag >= 1 and np.all(np.isfinite(u))
+                ok = exitflag >= 1 and bool(np.isfinite(u).all())
                 if len(rows) == m_i or (not ok and exitflag == -1):
                     break  # all rows, or a subset already infeasible
                 if not ok:

@@ -86,7 +86,7 @@ def select_Q(y_d: Array, y_d_prev: Array, weights: MPCWeights) -> tuple[Array, b
     constant : bool
         True when the reference is constant (``Q2`` chosen).
     """
-    constant = bool(np.array_equal(y_d, y_d_prev))
+    constant = bool((np.asarray(y_d) == y_d_prev).all())  # np.array_equal, for (6,) arrays
     return (weights.Q2 if constant else weights.Q1), constant
 
 
@@ -295,7 +295,8 @@ class VelocityFormMPC:
         self.solve = solve
         self._Bnu = Bnu = Ts * vehicle.M_inv
         self.gov_limits = gov_limits = limits.tightened(governor_margin)
-        boxed = bool(np.any(np.isfinite(limits.box_lo)) or np.any(np.isfinite(limits.box_hi)))
+        self._boxed = boxed = bool(np.any(np.isfinite(limits.box_lo))
+                                   or np.any(np.isfinite(limits.box_hi)))
         if scheduling not in ("frozen", "predicted"):
             raise ValueError(f"unknown scheduling {scheduling!r}")
         self.preview, self.scheduling = bool(preview), scheduling
@@ -382,7 +383,7 @@ class VelocityFormMPC:
         with its position clipped to the box. When it is reachable it is the answer of (20).
         """
         lim = self.limits
-        if np.all(y_d[:3] >= lim.box_lo) and np.all(y_d[:3] <= lim.box_hi):
+        if not self._boxed or ((y_d[:3] >= lim.box_lo) & (y_d[:3] <= lim.box_hi)).all():
             return y_d
         P = self.weights.P
         if not np.array_equal(P, np.diag(np.diag(P))):
