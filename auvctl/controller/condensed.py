@@ -213,6 +213,8 @@ def _dense_problem(qp: DenseQP) -> cp.Problem:
 
 #: the lower bound of a two-sided row that has none (DAQP's infinity)
 NO_LOWER = -1e30
+#: no terminal output row, for the compiled governor update
+_EMPTY = np.empty(0)
 
 
 @dataclass(frozen=True)
@@ -527,7 +529,7 @@ class CondensedGovernor(_CondensedBase):
                             self.reg, np.asarray(y_d, dtype=float), *self._box,
                             self._tau_bound2, np.asarray(tau_prev, dtype=float), p.tau_scale,
                             self._vmax2, float(self.limits.theta_max), self._M, H, g,
-                            self._A, self._upper, self._lower, E, e)
+                            self._A, self._upper, self._lower, E, e, _EMPTY)
             self.qp.set_two_sided(H, g, float(c), self._A, self._upper, self._lower, E, e)
             return
         A, up, lo = self._rows_into(tau_prev)
@@ -583,11 +585,13 @@ class CondensedMPC(_CondensedBase):
         if self.kernel is not None:
             H, g, E, e = self._H, self._g, self._E, self._e
             refs = self._no_refs if stage_refs is None else np.asarray(stage_refs, float)
-            c = self.kernel(p.Gx, p.X_free, p.Gdx, p.DX_free, N, self.Nu, Q, self.Rbar,
-                            refs, np.asarray(r, dtype=float), self._tau_bound2,
+            c = self.kernel(p.Gx, p.X_free, p.Gdx, p.DX_free, N, self.Nu, Q, refs,
+                            np.asarray(r, dtype=float), self._tau_bound2,
                             np.asarray(tau_prev, dtype=float), p.tau_scale, self._vmax2,
-                            float(self.limits.theta_max), self._Y, self._QY, self._ey, H, g,
+                            float(self.limits.theta_max), self._Y, self._QY, self._ey, g,
                             self._A, self._upper, self._lower, E, e)
+            np.matmul(self._Y.T, self._QY, out=H)  # the Hessian's one large product
+            H += self.Rbar
             self.qp.set_two_sided(H, g, float(c), self._A, self._upper, self._lower, E, e)
             return
         Gy, fy = p.rows("x", slice(0, N - 1), slice(0, 6))

@@ -300,14 +300,16 @@ def _terminal(Gx, X, Gdx, DX, N, Nu, r, E, e, first):  # pragma: no cover - comp
         row += 1
 
 
-def _mpc_data(Gx, X, Gdx, DX, N, Nu, Q, Rbar, refs, r, tau_bound2, tau_prev, tau_scale,
-              vmax2, theta_max, Y, QY, ey, H, g, A, up, lo, E, e
+def _mpc_data(Gx, X, Gdx, DX, N, Nu, Q, refs, r, tau_bound2, tau_prev, tau_scale,
+              vmax2, theta_max, Y, QY, ey, g, A, up, lo, E, e
               ):  # pragma: no cover - compiled (tested against numpy)
-    """`CondensedMPC.update`'s numbers from the prediction: ``H``, ``g`` and the returned
-    constant of the cost, the two-sided rows, ``E``, ``e``. ``refs`` (N-1, 6) are the
-    stage references (preview), or empty: ``r`` at every stage. ``Y``, ``QY`` (6(N-1),
-    6Nu) and ``ey`` (6(N-1)) are scratch: the output rows of stages ``1..N-1``, the same
-    weighted by ``Q``, and the output errors."""
+    """`CondensedMPC.update`'s numbers from the prediction: ``g`` and the returned
+    constant of the cost, the two-sided rows, ``E``, ``e``, and the factors ``Y``,
+    ``QY`` (6(N-1), 6Nu) of the Hessian ``Y^T QY + Rbar`` (the caller's one BLAS
+    product: ``np.dot`` compiled here took 5 of the first run's seconds): the output rows
+    of stages ``1..N-1`` and the same weighted by ``Q``. ``refs`` (N-1, 6) are the stage
+    references (preview), or empty: ``r`` at every stage; ``ey`` (6(N-1)) is scratch, the
+    output errors."""
     n = 6 * Nu
     m = N - 1
     for j in range(m):
@@ -327,10 +329,6 @@ def _mpc_data(Gx, X, Gdx, DX, N, Nu, Q, Rbar, refs, r, tau_bound2, tau_prev, tau
                     continue  # the paper's weights are diagonal
                 for a in range(n):
                     QY[6 * j + p, a] += w * Y[6 * j + q, a]
-    H[:, :] = np.dot(Y.T, QY)  # the one large product, BLAS's
-    for a in range(n):
-        for b in range(n):
-            H[a, b] += Rbar[a, b]
     for a in range(n):
         acc = 0.0
         for i in range(6 * m):
@@ -349,12 +347,13 @@ def _mpc_data(Gx, X, Gdx, DX, N, Nu, Q, Rbar, refs, r, tau_bound2, tau_prev, tau
 
 
 def _gov_data(Gx, X, Gdx, DX, N, Nu, LP_T, reg, y_d, box_i, box_sign, box_b, tau_bound2,
-              tau_prev, tau_scale, vmax2, theta_max, M, H, g, A, up, lo, E, e
+              tau_prev, tau_scale, vmax2, theta_max, M, H, g, A, up, lo, E, e, r_none
               ):  # pragma: no cover - compiled (tested against numpy)
     """`CondensedGovernor.update`'s numbers from the prediction: ``H``, ``g`` and the
     returned constant of ``||L^T (f_N + G_N u - y_d)||^2 + eps ||u||^2``, the two-sided
     rows with the box rows ``box_sign * G_N[box_i] u <= box_b - box_sign * f_N[box_i]``
-    after them, ``E``, ``e``. ``M`` (6, 6Nu) is scratch."""
+    after them, ``E``, ``e``. ``M`` (6, 6Nu) is scratch; ``r_none`` an empty array (no
+    terminal output row)."""
     n = 6 * Nu
     base = 12 * (N - 1)
     cvec = np.empty(6)
@@ -388,7 +387,7 @@ def _gov_data(Gx, X, Gdx, DX, N, Nu, LP_T, reg, y_d, box_i, box_sign, box_b, tau
         for a in range(n):
             A[row + k, a] = sign * Gx[base + i, a]
         up[row + k] = box_b[k] - sign * X[N - 1, i]
-    _terminal(Gx, X, Gdx, DX, N, Nu, _NO_R, E, e, 0)
+    _terminal(Gx, X, Gdx, DX, N, Nu, r_none, E, e, 0)
     return c
 
 
