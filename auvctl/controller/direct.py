@@ -107,7 +107,8 @@ class DirectDAQP:
                 m = len(A2) + m_e
                 buf = ws["buffers"] = (np.empty((m, qp.n)), np.empty(m), np.empty(m),
                                        np.empty(m, dtype=np.int32))
-            A, upper, lower, sense = (b[:k + m_e] for b in buf)
+            end = k + m_e
+            A, upper, lower, sense = buf[0][:end], buf[1][:end], buf[2][:end], buf[3][:end]
             E, e = (d["E"], d["e"]) if m_e else (np.empty((0, qp.n)), np.empty(0))
             self.kernels[0](A2, upper2, lower2, E, e, rows, warm, self.warm_start, A, upper,
                             lower, sense)
@@ -136,9 +137,11 @@ class DirectDAQP:
         if self.kernels is not None:
             member = np.zeros(len(A), dtype=np.bool_)
             member[rows] = True
-            out = np.empty(len(A), dtype=np.intp)
+            out = qp.workspace.get("violated")
+            if out is None or len(out) != len(A):
+                out = qp.workspace["violated"] = np.empty(len(A), dtype=np.intp)
             count = self.kernels[1](A, upper, lower, u, self.SCREEN_TOL, member, out)
-            return out[:count]
+            return out[:count].copy()
         Au = A @ u
         tol = self.SCREEN_TOL
         bad = np.flatnonzero((Au - upper > tol * np.maximum(1.0, np.abs(upper)))

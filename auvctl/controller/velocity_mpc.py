@@ -550,7 +550,7 @@ class VelocityFormMPC:
         y_d = self.reference.at_step(k)
         _, use_Q2 = select_Q(y_d, self.reference.at_step(k - 1), self.weights)
         model, far_from_singular = self._model(x)
-        y_goal, stage_refs = self.horizon_references(k)
+        y_goal, stage_refs = self.horizon_references(k) if self.preview else (y_d, None)
         schedule = self.stage_schedule(model, x, x_prev)
         passes = self.scheduling_iterations if schedule is not None else 1
         m = self.mpc
