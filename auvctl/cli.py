@@ -1124,6 +1124,57 @@ def one_blas_thread() -> None:
         os.environ.setdefault(var, "1")
 
 
+def exit_code_of(code: object) -> int:
+    """The process exit code ``sys.exit(code)`` gives: 0 for None, the int, else 1 (the
+    value is printed to stderr)."""
+    if code is None:
+        return 0
+    if isinstance(code, int):
+        return code
+    print(code, file=sys.stderr)
+    return 1
+
+
+def teardown_needed() -> str:
+    """Why the interpreter's normal exit is still needed after a command ("" when it is
+    not): another thread or a child process left running, whose joins and terminations
+    run at exit; a tracer, profiler or coverage, which writes its data then; or rclpy."""
+    import threading
+
+    if threading.active_count() > 1:
+        return "a thread is running"
+    mp = sys.modules.get("multiprocessing")
+    if mp is not None and mp.active_children():
+        return "a child process is running"
+    if sys.gettrace() is not None or sys.getprofile() is not None or "coverage" in sys.modules:
+        return "a tracer or profiler is active"
+    if "rclpy" in sys.modules:
+        return "ROS 2 was loaded (its middleware cleans up in the C++ exit handlers)"
+    return ""
+
+
+def exit_now(code: object) -> None:
+    """End the process with ``code`` once the command is done, without the interpreter's
+    teardown when nothing needs it (`teardown_needed`).
+
+    The teardown frees every object of some 950 modules; with numba's compiler loaded (the
+    fast path, the compiled plant) it took 0.3-0.4 s of a 2.6-s ``simulate --fast`` of
+    Case 1, after the log was written. Like mypy's ``hard_exit``: the output streams and
+    logging are flushed first, the exit code is the same, and the files the commands write
+    are closed (and renamed into place) before they return.
+    """
+    status = exit_code_of(code)
+    if teardown_needed():
+        sys.exit(status)
+    import logging
+
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(status)
+
+
 def main() -> None:
     """Entry point of the ``auvctl`` script and ``python -m auvctl``."""
     one_blas_thread()
@@ -1132,7 +1183,9 @@ def main() -> None:
     except KeyboardInterrupt:
         # Ctrl-C outside a run (e.g. while importing): no traceback
         err.print("[yellow]interrupted[/]")
-        sys.exit(EXIT_INTERRUPTED)
+        exit_now(EXIT_INTERRUPTED)
+    except SystemExit as done:  # every command ends here (Typer's standalone mode)
+        exit_now(done.code)
 
 
 from auvctl.ros.cli import ros_app  # noqa: E402  (it uses the helpers above)

@@ -440,3 +440,43 @@ def test_sigint_to_a_real_simulate_keeps_the_partial_log_and_exits_130(tmp_path)
     assert back.n < 3001
     np.testing.assert_allclose(back.time, 0.1 * np.arange(back.n), atol=1e-9)
     assert np.all(np.isfinite(back.eta))
+
+
+# --- the exit: no interpreter teardown when nothing needs it ------------------------------
+
+_EXIT_PROBE = """
+import atexit, sys, threading, time
+atexit.register(lambda: print("teardown ran", flush=True))
+if sys.argv[1] == "thread":  # a command that left a thread running
+    threading.Thread(target=time.sleep, args=(3.0,)).start()
+sys.argv = ["auvctl", *sys.argv[2:]]
+from auvctl.cli import main
+main()
+"""
+
+
+def _probe(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("COV")}
+    return subprocess.run([sys.executable, "-c", _EXIT_PROBE, *args], capture_output=True,
+                          text=True, cwd=cwd, env=env, timeout=300)
+
+
+def test_a_finished_command_exits_without_teardown_with_its_code_and_output(tmp_path):
+    """After a command, `main` ends the process at once (the atexit handler never runs):
+    the exit code, the output and the log are those of a normal exit. With a thread
+    left running, the normal exit (and its handlers) runs instead."""
+    log = tmp_path / "run.h5"
+    r = _probe("none", "simulate", "case2_test1", "--set", "simulation.duration=2", "-o",
+               str(log), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "teardown ran" not in r.stdout
+    out = r.stdout + r.stderr  # the summary table to its last line, flushed
+    assert "degraded steps (input held)" in out and "log written to" in out
+    res = read_log(log)  # written, closed and renamed before the exit
+    assert res.complete and res.n == 21
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "x"\n[simulation]\nTs = -1.0\n')
+    r = _probe("none", "validate", str(bad), cwd=tmp_path)
+    assert r.returncode == 2 and "simulation.Ts" in r.stderr and "teardown ran" not in r.stdout
+    r = _probe("thread", "validate", "case1_spiral", cwd=tmp_path)
+    assert r.returncode == 0 and "teardown ran" in r.stdout, r.stderr
