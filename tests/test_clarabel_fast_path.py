@@ -166,7 +166,10 @@ def test_failures_are_reported_as_the_old_path_reports_them():
     assert a.status == b.status == SolveStatus.INFEASIBLE
     assert a.message == b.message and x.value is None and tx.value is None
     a, b = both(np.full(3, 5.0), -np.ones(3), {"max_iter": 1})  # the iteration limit
-    assert a.status == b.status == SolveStatus.ERROR and a.message == b.message
+    # its last iterate is kept, INACCURATE (the controllers check its plan), on both paths
+    assert a.status == b.status == SolveStatus.INACCURATE and a.message == b.message
+    assert "user_limit" in a.message
+    np.testing.assert_array_equal(x.value, tx.value)
     # back to the normal options: the iteration limit was this call's only (the old path
     # keeps it, set on its one Clarabel instance, for every later solve)
     a, _ = both(np.full(3, 0.5), -np.ones(3))
