@@ -219,8 +219,11 @@ def test_goal_redirects_to_a_new_docking_pose(ros, tmp_path):
         if not spin_until(node, lambda: pub.get_subscription_count() > 0, 120):
             pytest.fail("the controller's goal subscription was never matched: "
                         + (tmp_path / "control.log").read_text()[-2000:])
+        # ... and only once this node takes the odometry too: matched late, it saw no step
+        # before the run ended (1 run in 5 on a fast machine)
         sim = start("ros", "sim", "case2_test1", *sets, "-o", str(log), "-q", "--ros-args",
-                    "-p", "wrench_timeout:=30.0", log=tmp_path / "sim.log")
+                    "-p", "wrench_timeout:=30.0", "-p", "startup_subscribers:=2",
+                    log=tmp_path / "sim.log")
         spin_while_running(node, sim, ctl, tmp_path / "control.log", period=0.02)
         assert sim.returncode == 0, (tmp_path / "sim.log").read_text()
     finally:
@@ -526,6 +529,11 @@ def test_bad_frames_parameter_is_exit_2(tmp_path):
                         "frames:=nwu"], capture_output=True, text=True, env=dict(os.environ),
                        timeout=120)
     assert r.returncode == 2 and "frames" in r.stderr and "Traceback" not in r.stderr
+    r = subprocess.run([*AUVCTL, "ros", "sim", "case2_test1", "-o", str(tmp_path / "x.h5"),
+                        "--ros-args", "-p", "startup_subscribers:=0"], capture_output=True,
+                       text=True, env=dict(os.environ), timeout=120)
+    assert r.returncode == 2 and "startup_subscribers" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr and not (tmp_path / "x.h5").exists()
 
 
 def test_a_solve_record_round_trips_through_its_diagnostic_status(ros):

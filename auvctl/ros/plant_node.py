@@ -82,7 +82,9 @@ class LockStepController(Node):
     """A `Controller` for `simulate` whose ``step`` goes over ROS (module docstring).
 
     ROS parameters: ``frames``, ``world_frame``, ``body_frame``, ``topics.<role>``,
-    ``wrench_timeout`` (s, default 2), ``startup_timeout`` (s, default 60).
+    ``wrench_timeout`` (s, default 2), ``startup_timeout`` (s, default 60),
+    ``startup_subscribers`` (default 1: the controller; more when a recorder or a viewer
+    must see the run from its first step).
     """
 
     def __init__(self, qp_names: tuple[str, ...], horizon: int, Ts: float):
@@ -92,6 +94,10 @@ class LockStepController(Node):
         wire.declare_fixed(self, "Ts", Ts, any_type=True)  # see ControllerNode
         self.wrench_timeout = float(wire.declare_fixed(self, "wrench_timeout", 2.0))
         self.startup_timeout = float(wire.declare_fixed(self, "startup_timeout", 60.0))
+        self.startup_subscribers = wire.declare_fixed(self, "startup_subscribers", 1)
+        if not isinstance(self.startup_subscribers, int) or self.startup_subscribers < 1:
+            raise ValueError("ROS parameter startup_subscribers: must be an integer >= 1, not "
+                             f"{self.startup_subscribers!r}")
         t = self.w.topics
         self.pub_clock = self.create_publisher(Clock, "/clock", qos())
         self.pub_odom = self.create_publisher(Odometry, t["odometry"], qos())
@@ -137,12 +143,16 @@ class LockStepController(Node):
 
     def wait_for_controller(self) -> bool:
         """Wait (``startup_timeout``) until a controller subscribes odometry and publishes
-        wrenches, so that step 0 is not lost to discovery; then up to `RECORDS_GRACE` for
+        wrenches, so that step 0 is not lost to discovery (with ``startup_subscribers``
+        > 1, until that many nodes take the odometry: in lock-step, simulated time runs far
+        ahead of discovery, and a subscriber matched late misses the run's start, or all of
+        it); then up to `RECORDS_GRACE` for
         its records' publishers (references, diagnostics), which discovery may bring a
         moment later: step 0's records would otherwise be NaN in the log. A controller
         that publishes only wrenches pays that grace once."""
         t = self.w.topics
-        if not self._spin_until(lambda: (self.count_subscribers(t["odometry"]) > 0
+        need = self.startup_subscribers
+        if not self._spin_until(lambda: (self.count_subscribers(t["odometry"]) >= need
                                          and self.count_publishers(t["wrench"]) > 0),
                                 self.startup_timeout):
             return False
