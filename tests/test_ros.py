@@ -313,11 +313,14 @@ def state(k):
 
 def test_controller_node_faults_and_watchdog(ros, tmp_path):
     """Rejected with an ERROR and never stepped: NaN odometry, a non-unit quaternion, a
-    stamp going backwards, a NaN goal, a goal outside the workspace. The watchdog publishes
-    the zero wrench after 5 Ts of silence, and the step after the gap is the controller's
-    step with x(k-1) re-initialised to x(k) (an in-process controller given the same
+    stamp going backwards or repeated with another state, a NaN goal, a goal outside the
+    workspace; the last odometry repeated is answered again, as no new step. The watchdog
+    publishes the zero wrench after 5 Ts of silence, and the step after the gap is the
+    controller's step with x(k-1) re-initialised to x(k) (an in-process controller given the same
     messages), not the one with the state from before the gap."""
     from geometry_msgs.msg import PoseStamped
+
+    from auvctl.ros import wire
 
     Ts = 0.1
     ctl = start("ros", "control", "case2_test2", log=tmp_path / "control.log")
@@ -331,6 +334,19 @@ def test_controller_node_faults_and_watchdog(ros, tmp_path):
             fake.send(state(k), k * Ts)
             taus.append(fake.wrench_at(k * Ts, 60.0))
             assert taus[-1] is not None, (tmp_path / "control.log").read_text()
+        # step 2's odometry again (a plant's retransmission): the same wrench again, and no
+        # new step (the replay below would differ); the same stamp with another state is
+        # rejected
+        n = len(fake.wrenches)
+        fake.send(state(2), 2 * Ts)
+        assert spin_until(node, lambda: len(fake.wrenches) > n, 30)
+        again = fake.wrenches[-1]
+        assert wire.ns_of_stamp(again.header.stamp) == wire.ns_of_time(2 * Ts)
+        assert np.array_equal(wire.tau_of_wrench(again, "ned"), taus[2])
+        moved = state(2)
+        moved[0] += 0.01
+        fake.send(moved, 2 * Ts)
+        assert fake.errors("stamp 0.200000000 s is not after")
         # bad odometry at step 3: no wrench for it, an ERROR each
         bad = state(3)
         bad[7] = math.nan
@@ -339,7 +355,7 @@ def test_controller_node_faults_and_watchdog(ros, tmp_path):
         fake.send(state(3), 3 * Ts, quat=(0.0, 0.0, 0.0, 1.2))
         assert fake.errors("not 1")
         fake.send(state(1), 1 * Ts)
-        assert fake.errors("is not after")
+        assert fake.errors("stamp 0.100000000 s is not after")
         assert fake.wrench_at(3 * Ts, 0.5) is None
         # goals: NaN, and outside |x| <= 16
         for pos, text in (((math.nan, 0.0, 0.0), "non-finite"), ((30.0, 0.0, 0.0), "outside")):
@@ -352,8 +368,6 @@ def test_controller_node_faults_and_watchdog(ros, tmp_path):
         n_before = len(fake.wrenches)
         spin_until(node, lambda: False, 1.5)
         assert fake.errors("no odometry for")
-        from auvctl.ros import wire
-
         safe = [wire.tau_of_wrench(w, "ned") for w in fake.wrenches[n_before:]]
         assert safe and all(np.array_equal(s, np.zeros(6)) for s in safe)
         # back at step 20
@@ -399,8 +413,9 @@ def test_controller_node_faults_and_watchdog(ros, tmp_path):
 def test_plant_node_holds_the_input_on_a_bad_or_missing_wrench(ros, tmp_path):
     """``auvctl ros sim`` against this process as the controller: a NaN wrench at step 3 is
     rejected and the last valid input held; no wrench at step 5 holds the last input after
-    ``wrench_timeout``; both are counted in the log. The ROS parameter ``Ts`` (0.2 s here,
-    the scenario says 0.1 s) sets the step."""
+    ``wrench_timeout``; both are counted in the log. Step 0's first odometry goes
+    unanswered, as if lost to discovery: the plant re-sends it. The ROS parameter ``Ts``
+    (0.2 s here, the scenario says 0.1 s) sets the step."""
     import h5py
     from geometry_msgs.msg import WrenchStamped
     from nav_msgs.msg import Odometry
@@ -410,10 +425,13 @@ def test_plant_node_holds_the_input_on_a_bad_or_missing_wrench(ros, tmp_path):
     node = rclpy.create_node("test_controller")
     pub = node.create_publisher(WrenchStamped, "wrench", 10)
 
+    dropped = []
+
     def answer(m):
         k = round(wire.ns_of_stamp(m.header.stamp) / 2e8)
-        if k == 5:
-            return  # lost
+        if k == 5 or (k == 0 and not dropped):
+            dropped.append(k)
+            return  # lost; step 0 is re-sent by the plant (not a timeout)
         tau = np.array([float(k), 0, 0, 0, 0, 0]) if k != 3 else np.full(6, math.nan)
         pub.publish(wire.wrench_msg(tau, m.header, "ned"))
 
@@ -436,6 +454,8 @@ def test_plant_node_holds_the_input_on_a_bad_or_missing_wrench(ros, tmp_path):
     assert np.array_equal(res.tau[:, 0], expected)
     with h5py.File(log) as f:
         assert f.attrs["ros_wrench_timeouts"] == 1 and f.attrs["ros_wrench_rejected"] == 1
+        assert f.attrs["ros_step0_resends"] >= 1 and dropped[0] == 0
+    assert "step 0 re-sent" in out
 
 
 def test_plant_node_interrupted_writes_a_partial_log(ros, tmp_path):

@@ -112,7 +112,9 @@ def sim(
     lat = stats.latency()
     _cli.err.print(
         f"lock-step: {int(lat['steps'])} wrenches, {len(stats.timeouts)} timed out, "
-        f"{len(stats.rejected)} rejected; odometry to wrench median "
+        f"{len(stats.rejected)} rejected"
+        + (f", step 0 re-sent {stats.resends} times" if stats.resends else "")
+        + "; odometry to wrench median "
         f"{1e3 * lat.get('round_trip_median', float('nan')):.2f} ms, p99 "
         f"{1e3 * lat.get('round_trip_p99', float('nan')):.2f} ms; added by the loop median "
         f"{1e3 * lat.get('added_median', float('nan')):.2f} ms, p99 "

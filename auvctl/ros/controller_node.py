@@ -8,7 +8,12 @@ redirects it (`auvctl.reference.redirect`). All control is the controller object
 Time and steps. The first accepted odometry stamp is ``t = 0`` of the scenario; a message
 stamped ``t`` is step ``k = round(t / Ts)``. Then:
 
-- a stamp not after the last accepted one (backwards or repeated) is rejected (ERROR);
+- the odometry of the step just answered, again (the same stamp and state: a plant's
+  retransmission, as the lock-step plant re-sends step 0 until it has its wrench, since
+  discovery may match one direction late) is answered again with the same messages,
+  without a new step (counted as ``repeated``);
+- any other stamp not after the last accepted one (backwards, or repeated with another
+  state) is rejected (ERROR);
 - a stamp more than ``grid_tolerance`` Ts off the grid is stepped as ``k`` with a WARN;
 - a stamp of the step already done (faster odometry than Ts) is skipped with a WARN;
 - a stamp that skips steps (late, or messages lost) is stepped with a WARN, with
@@ -109,16 +114,22 @@ class ControllerNode(Node):
         self.last_rx = None  # node-clock time of the last valid odometry
         self.stale = False
         self.pending_goal: np.ndarray | None = None
+        # the last step's stamp, state and what was published for it: a retransmission of
+        # that odometry is answered with the same messages (module docstring)
+        self.answer: tuple[int, np.ndarray, list[tuple[object, object]]] | None = None
         self.counts = {"steps": 0, "rejected": 0, "skipped": 0, "off_grid": 0, "late": 0,
-                       "watchdog": 0, "goals": 0, "goals_rejected": 0}
+                       "watchdog": 0, "goals": 0, "goals_rejected": 0, "repeated": 0}
 
     # -- publishing ---------------------------------------------------------------------
-    def _diag(self, header: Header, statuses: list) -> None:
-        self.pub_diag.publish(wire.diagnostics_msg(header, statuses))
+    def _diag(self, header: Header, statuses: list) -> DiagnosticArray:
+        m = wire.diagnostics_msg(header, statuses)
+        self.pub_diag.publish(m)
+        return m
 
-    def _error(self, header: Header, name: str, message: str, **values: object) -> None:
+    def _error(self, header: Header, name: str, message: str,
+               **values: object) -> DiagnosticArray:
         self.get_logger().error(message)
-        self._diag(header, [wire.status(name, wire.ERROR, message, **values)])
+        return self._diag(header, [wire.status(name, wire.ERROR, message, **values)])
 
     # -- odometry -------------------------------------------------------------------------
     def on_odometry(self, m: Odometry) -> None:
@@ -132,6 +143,11 @@ class ControllerNode(Node):
         except ValueError as exc:
             self.counts["rejected"] += 1
             self._error(h, INPUT_STATUS, f"odometry rejected: {exc}")
+            return
+        if self.answer is not None and ns == self.answer[0] and np.array_equal(x, self.answer[1]):
+            self.counts["repeated"] += 1
+            for pub, msg in self.answer[2]:
+                pub.publish(msg)
             return
         if self.last_ns is not None and ns <= self.last_ns:
             self.counts["rejected"] += 1
@@ -172,13 +188,16 @@ class ControllerNode(Node):
             # a numerical failure on this state: the safe wrench, and a fresh start
             self.stale = True
             body = Header(stamp=h.stamp, frame_id=self.w.body_frame)
-            self.pub_wrench.publish(wire.wrench_msg(self.safe_wrench, body, self.w.frames))
+            wrench = wire.wrench_msg(self.safe_wrench, body, self.w.frames)
+            self.pub_wrench.publish(wrench)
             self.tau_prev = self.safe_wrench.copy()
-            self._error(h, STEP_STATUS, f"controller failed at step {k}: {exc}")
+            diag = self._error(h, STEP_STATUS, f"controller failed at step {k}: {exc}")
+            self.answer = (ns, x, [(self.pub_wrench, wrench), (self.pub_diag, diag)])
             return
         tau = np.asarray(out.tau, dtype=float)
         body = Header(stamp=h.stamp, frame_id=self.w.body_frame)
-        self.pub_wrench.publish(wire.wrench_msg(tau, body, self.w.frames))
+        sent = [(self.pub_wrench, wire.wrench_msg(tau, body, self.w.frames))]
+        self.pub_wrench.publish(sent[0][1])
         step_time = time.perf_counter() - t_start
         self.x_prev, self.tau_prev, self.k_last, self.stale = x, tau, k, False
         # silence is counted from when the node is ready again: a long solve (the first
@@ -186,18 +205,21 @@ class ControllerNode(Node):
         self.last_rx = self.get_clock().now()
         self.counts["steps"] += 1
         hdr = Header(stamp=h.stamp, frame_id=self.w.world_frame)
-        self.pub_ref.publish(wire.pose_msg(out.desired, hdr, self.w.frames))
-        self.pub_reach.publish(wire.pose_msg(out.reachable, hdr, self.w.frames))
+        sent += [(self.pub_ref, wire.pose_msg(out.desired, hdr, self.w.frames)),
+                 (self.pub_reach, wire.pose_msg(out.reachable, hdr, self.w.frames))]
         if out.dnu is not None:
             ys = predicted_outputs(lpv_model(self.vehicle, x, self.Ts), x, x_prev, out.dnu)
-            self.pub_path.publish(wire.path_msg(ys, hdr, self.w.frames))
+            sent.append((self.pub_path, wire.path_msg(ys, hdr, self.w.frames)))
+        for pub, m_out in sent[1:]:
+            pub.publish(m_out)
         statuses = [wire.solve_status(qp, rec) for qp, rec in out.solves.items()]
         level = wire.ERROR if out.degraded else (wire.WARN if notes else wire.OK)
         msg = "; ".join(notes) or ("degraded: no plan left, tau(k-1) held"
                                    if out.degraded else "ok")
         statuses.append(wire.status(STEP_STATUS, level, msg, k=k, degraded=out.degraded,
                                     step_time=step_time, **self.counts))
-        self._diag(h, statuses)
+        sent.append((self.pub_diag, self._diag(h, statuses)))
+        self.answer = (ns, x, sent)
 
     # -- goal -----------------------------------------------------------------------------
     def on_goal(self, m: PoseStamped) -> None:

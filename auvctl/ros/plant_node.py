@@ -8,10 +8,11 @@ integrates one interval, logs the row and goes on. So the log and the summary ar
 controller node publishes on ``reference``, ``reachable`` and ``diagnostics``).
 
 A wrench that does not come within ``wrench_timeout`` s (the first one: ``startup_timeout``,
-which covers the controller's first solve and discovery) holds the last applied input; a
-non-finite wrench is rejected and the last valid one held. Both are counted, logged by the
-node's logger and written as root attributes of the HDF5 log (``ros_wrench_timeouts``,
-``ros_wrench_rejected``).
+which covers the controller's first solve and discovery; step 0's odometry is re-sent every
+`RESEND` s meanwhile, since discovery may match one direction late) holds the last applied
+input; a non-finite wrench is rejected and the last valid one held. Both are counted,
+logged by the node's logger and written as root attributes of the HDF5 log
+(``ros_wrench_timeouts``, ``ros_wrench_rejected``; ``ros_step0_resends`` counts the re-sends).
 """
 
 from __future__ import annotations
@@ -41,6 +42,8 @@ NODE_NAME = "auvctl_plant"
 RECORD_TOPICS = ("reference", "reachable", "diagnostics")
 #: how long (s) the plant waits, once a controller is there, for its records' publishers
 RECORDS_GRACE = 2.0
+#: s between re-sends of step 0's odometry while its wrench has not come
+RESEND = 1.0
 
 
 def qp_names_of(loaded: LoadedScenario) -> tuple[str, ...]:
@@ -62,6 +65,8 @@ class LockStepStats:
     controller: list[float] = field(default_factory=list)
     timeouts: list[int] = field(default_factory=list)
     rejected: list[int] = field(default_factory=list)
+    #: times step 0's odometry was re-sent while its wrench had not come
+    resends: int = 0
 
     def latency(self) -> dict[str, float]:
         """Median and p99 of the odometry-to-wrench round trip and of the part the loop adds
@@ -169,12 +174,26 @@ class LockStepController(Node):
         for box in self.inbox.values():
             for old in [s for s in box if s < ns]:
                 del box[old]
+        clock, odom = Clock(clock=wire.stamp(ns)), wire.odometry_msg(x, ns, self.w)
         with wire.shutdown_as_interrupt():  # the context may be going down
-            self.pub_clock.publish(Clock(clock=wire.stamp(ns)))
+            self.pub_clock.publish(clock)
             t0 = time.perf_counter()
-            self.pub_odom.publish(wire.odometry_msg(x, ns, self.w))
+            self.pub_odom.publish(odom)
         timeout = self.startup_timeout if k == 0 else self.wrench_timeout
-        m = self._wait("wrench", ns, timeout)
+        if k == 0:
+            # the graph may show the controller's endpoints before discovery has matched
+            # them both ways (or a recorder counted as the subscriber): step 0 is re-sent
+            # until its wrench comes; the controller answers a repeat without a new step
+            end = time.monotonic() + timeout
+            while (m := self._wait("wrench", ns, min(RESEND, end - time.monotonic()))) is None:
+                if time.monotonic() >= end:
+                    break
+                self.stats.resends += 1
+                with wire.shutdown_as_interrupt():
+                    self.pub_clock.publish(clock)
+                    self.pub_odom.publish(odom)
+        else:
+            m = self._wait("wrench", ns, timeout)
         nan6 = np.full(6, np.nan)
         if m is None:
             self.stats.timeouts.append(k)
@@ -224,6 +243,7 @@ def annotate_log(path: str | Path, stats: LockStepStats) -> None:
     with h5py.File(path, "a") as f:
         f.attrs["ros_wrench_timeouts"] = len(stats.timeouts)
         f.attrs["ros_wrench_rejected"] = len(stats.rejected)
+        f.attrs["ros_step0_resends"] = stats.resends
         for key, value in stats.latency().items():
             f.attrs[f"ros_latency_{key}" if key != "steps" else "ros_steps"] = value
 
