@@ -283,20 +283,13 @@ def run_controller(loaded_for: Callable[[float | None], LoadedScenario],
     ros_args : list of str
         The ``--ros-args ...`` part of the command line.
     """
-    with wire.deferred_interrupts():
-        rclpy.init(args=["auvctl", *ros_args])
+    with wire.ros_session(ros_args, NODE_NAME) as ts:
+        node = ControllerNode(loaded_for(ts))
         try:
-            wire.check_interrupt()  # a signal before rclpy.init did not shut the context
-            ts = wire.startup_Ts(NODE_NAME)
-            node = ControllerNode(loaded_for(ts))
-            try:
-                with wire.shutdown_as_interrupt():
-                    rclpy.spin(node)
-            except KeyboardInterrupt:
-                pass  # Ctrl-C or SIGTERM: rclpy's handler has shut the context down
-            finally:
-                node.destroy_node()
+            with wire.shutdown_as_interrupt():
+                rclpy.spin(node)
+        except KeyboardInterrupt:
+            pass  # Ctrl-C or SIGTERM: rclpy's handler has shut the context down
         finally:
-            if rclpy.ok():
-                rclpy.shutdown()
+            node.destroy_node()
     return 0

@@ -269,22 +269,15 @@ def run_plant(loaded_for: Callable[[float | None], LoadedScenario], ros_args: li
     """
     from auvctl.run import run_scenario
 
-    with wire.deferred_interrupts():
-        rclpy.init(args=["auvctl", *ros_args])
+    with wire.ros_session(ros_args, NODE_NAME) as ts:
+        loaded = loaded_for(ts)
+        s = loaded.scenario
+        node = LockStepController(qp_names_of(loaded), s.controller.N, s.simulation.Ts)
         try:
-            wire.check_interrupt()  # a signal before rclpy.init did not shut the context
-            ts = wire.startup_Ts(NODE_NAME)
-            loaded = loaded_for(ts)
-            s = loaded.scenario
-            node = LockStepController(qp_names_of(loaded), s.controller.N, s.simulation.Ts)
-            try:
-                if not node.wait_for_controller():
-                    return None, node.stats
-                res = run_scenario(loaded, on_step=on_step, controller=node)
-                res.metadata["controller"] = f"{s.controller.type} (ROS 2, {node.w.frames})"
-                return res, node.stats
-            finally:
-                node.destroy_node()
+            if not node.wait_for_controller():
+                return None, node.stats
+            res = run_scenario(loaded, on_step=on_step, controller=node)
+            res.metadata["controller"] = f"{s.controller.type} (ROS 2, {node.w.frames})"
+            return res, node.stats
         finally:
-            if rclpy.ok():
-                rclpy.shutdown()
+            node.destroy_node()

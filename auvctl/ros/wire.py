@@ -94,6 +94,28 @@ def check_interrupt() -> None:
 
 
 @contextmanager
+def ros_session(ros_args: list[str], name: str) -> Iterator[float | None]:
+    """rclpy initialised with ``ros_args`` under `deferred_interrupts`, and shut down on
+    exit; yields the ROS parameter ``Ts`` given to node ``name`` (`startup_Ts`).
+
+    Parameters
+    ----------
+    ros_args : list of str
+        The ``--ros-args ...`` part of the command line.
+    name : str
+        The node's name (its parameters are read as ``name``'s).
+    """
+    with deferred_interrupts():
+        rclpy.init(args=["auvctl", *ros_args])
+        try:
+            check_interrupt()  # a signal before rclpy.init did not shut the context
+            yield startup_Ts(name)
+        finally:
+            if rclpy.ok():
+                rclpy.shutdown()
+
+
+@contextmanager
 def shutdown_as_interrupt() -> Iterator[None]:
     """Turn rclpy's shutdown on Ctrl-C or SIGTERM into ``KeyboardInterrupt``.
 
