@@ -185,6 +185,38 @@ class WaypointReference(StrictModel):
 ReferenceSettings = Annotated[SpiralReference | WaypointReference, Field(discriminator="type")]
 
 
+class HoldMass(StrictModel):
+    """Multipliers on the controller's vehicle for the mass matrix ``M_h`` of the input
+    matrix ``B = [0; Ts M_h^-1]`` while the reference is constant (README, "Robustness");
+    ``A(x)``, and ``B`` while the reference moves, keep the vehicle's ``M``. Each > 0,
+    dimensionless; each scales the same vehicle-file keys as the `PlantScale` multiplier
+    of its name."""
+
+    mass: PositiveFloat = 1.0
+    """``m`` and ``W`` together."""
+    inertia: PositiveFloat = 1.0
+    """``I_xx, I_yy, I_zz``."""
+    added_mass: PositiveFloat = 1.0
+    """Every added-mass derivative: all of ``M_A``."""
+
+    @property
+    def is_model(self) -> bool:
+        """``M_h`` is the vehicle's ``M`` (the paper's controller)."""
+        return self == HoldMass()
+
+    def build_vehicle(self, model: Vehicle) -> Vehicle:
+        """The vehicle whose ``M`` gives the hold's ``B``: ``model`` itself when every
+        multiplier is 1.
+
+        Raises
+        ------
+        InputError
+            The scaled mass matrix is not positive definite.
+        """
+        return scale_vehicle(model, self.model_dump(),
+                             f"{model.name} scaled by [controller.hold_mass]")
+
+
 class ControllerSettings(StrictModel):
     """Controller settings; the defaults are the proposed controller's of Table II."""
 
@@ -214,6 +246,13 @@ class ControllerSettings(StrictModel):
     scheduling_iterations: Annotated[int, Field(ge=1, le=10)] = 1
     """Passes of the ``predicted`` scheduling per step (each re-schedules along the last
     pass's plan and solves again)."""
+    hold_mass: HoldMass = HoldMass()
+    """The mass matrix of the input matrix ``B`` on the steps of a constant reference
+    (Algorithm 1's ``Q2`` steps: the docked hold), as multipliers on the vehicle's
+    (default: the vehicle's own, the paper's). Fewer kilograms in ``B`` make the hold
+    correct less per step: gain margin against a plant lighter than the model. The
+    proposed controller's, on the condensed QPs with frozen scheduling; the baseline
+    ignores it."""
 
     @model_validator(mode="after")
     def _check(self) -> ControllerSettings:
@@ -491,14 +530,20 @@ def _plant_problem(plant: PlantSettings, model_vehicle: str) -> tuple[str, str] 
     except OSError as exc:  # e.g. a file name too long for the file system
         return "vehicle", f"cannot read the vehicle file: {exc.strerror or exc}"
     except InputError as exc:
-        if plant.scale == PlantScale():
+        name = _scale_at_fault(plant.scale.model_dump(), exc)
+        if name is None:
             return "vehicle", str(exc)
-        # the scaled table that M cannot carry, named by the scales that touch it
-        tables = {p.key.split(".")[0] for p in exc.problems}
-        for name in SCALED_KEYS:
-            if getattr(plant.scale, name) != 1.0 and SCALED_KEYS[name][0] in tables:
-                return f"scale.{name}", "; ".join(p.message for p in exc.problems)
-        return "vehicle", str(exc)
+        return f"scale.{name}", "; ".join(p.message for p in exc.problems)
+    return None
+
+
+def _scale_at_fault(scales: dict[str, float], exc: InputError) -> str | None:
+    """The multiplier (a key of `SCALED_KEYS`) that touches the vehicle-file table a scaled
+    vehicle's error names, or None when no multiplier other than 1 does."""
+    tables = {p.key.split(".")[0] for p in exc.problems}
+    for name, factor in scales.items():
+        if factor != 1.0 and SCALED_KEYS[name][0] in tables:
+            return name
     return None
 
 
@@ -531,6 +576,32 @@ class Scenario(StrictModel):
             problem = _plant_problem(self.plant, self.vehicle)
             if problem is not None:
                 raise KeyedValueError(f"plant.{problem[0]}", problem[1])
+        return self
+
+    @model_validator(mode="after")
+    def _hold_mass_valid(self) -> Scenario:
+        hold = self.controller.hold_mass
+        if hold.is_model:
+            return self
+        key = "controller.hold_mass." + next(k for k, v in hold.model_dump().items() if v != 1)
+        if self.controller.type == "velocity":
+            # the sparse CVXPY problems are compiled with one B, and the predicted
+            # schedule's stage matrices keep the first one
+            if self.solver.formulation != "condensed":
+                raise KeyedValueError(key, 'needs solver.formulation = "condensed" (or '
+                                           "--fast): the sparse problems have one B")
+            if self.controller.scheduling != "frozen":
+                raise KeyedValueError(key, 'needs controller.scheduling = "frozen"')
+        try:
+            model = load_vehicle(self.vehicle)
+        except (InputError, OSError):
+            return self  # the vehicle's own error, reported where the run loads it
+        try:
+            hold.build_vehicle(model)
+        except InputError as exc:
+            name = _scale_at_fault(hold.model_dump(), exc)
+            raise KeyedValueError(f"controller.hold_mass.{name}" if name else key,
+                                  "; ".join(p.message for p in exc.problems)) from None
         return self
 
     @model_validator(mode="after")

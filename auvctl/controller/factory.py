@@ -67,7 +67,9 @@ def build_controller(s: Scenario, vehicle: Vehicle, reference: Reference) -> Con
                            scheduling=c.scheduling,
                            scheduling_iterations=c.scheduling_iterations,
                            kernels=s.solver.interface == "direct",
-                           kernels_after=kernels_from(s.simulation.steps, KERNELS_AFTER))
+                           kernels_after=kernels_from(s.simulation.steps, KERNELS_AFTER),
+                           hold_model=None if c.hold_mass.is_model
+                           else c.hold_mass.build_vehicle(vehicle))
 
 
 def check_solver(s: Scenario, source: str) -> None:

@@ -52,7 +52,8 @@ class LPVModel:
         return np.vstack((np.zeros((6, 6)), self.Bnu))
 
 
-def lpv_model(vehicle: Vehicle, x: Array, Ts: float) -> LPVModel:
+def lpv_model(vehicle: Vehicle, x: Array, Ts: float,
+              input_model: Vehicle | None = None) -> LPVModel:
     """Evaluate eq. (16) at the state ``x = [eta; nu]``.
 
     Parameters
@@ -62,6 +63,9 @@ def lpv_model(vehicle: Vehicle, x: Array, Ts: float) -> LPVModel:
         Measured state (m, rad, m/s, rad/s).
     Ts : float
         Control step, s.
+    input_model : Vehicle, optional
+        The vehicle whose ``M`` gives ``B = [0; Ts M^-1]`` (``controller.hold_mass``);
+        default ``vehicle``. ``Ad`` always takes ``vehicle``'s.
 
     Returns
     -------
@@ -74,7 +78,7 @@ def lpv_model(vehicle: Vehicle, x: Array, Ts: float) -> LPVModel:
         TsJ1=Ts * rotation_zyx(eta[3], eta[4], eta[5]),
         TsJ2=Ts * euler_rate_zyx(eta[3], eta[4]),
         Ad=np.eye(6) - Ts * (vehicle.M_inv @ CD),
-        Bnu=Ts * vehicle.M_inv,
+        Bnu=Ts * (input_model or vehicle).M_inv,
     )
 
 

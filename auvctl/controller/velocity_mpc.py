@@ -252,6 +252,13 @@ class VelocityFormMPC:
         the numba kernels of `auvctl.controller.fast_kernel` (the fast path; the same
         numbers to rounding), when numba is available, from step `KERNELS_AFTER` on
         (``kernels_after``). False: numpy only.
+    hold_model : Vehicle, optional
+        ``controller.hold_mass``: on the steps where Algorithm 1 takes ``Q2`` (a constant
+        reference: the docked hold) every prediction's input matrix is
+        ``B = [0; Ts M_h^-1]`` with ``hold_model``'s ``M``; ``Ad``, and ``B`` on the
+        other steps, keep ``vehicle``'s. Needs the condensed formulation and frozen
+        scheduling (whose QPs take ``B`` with each step's model). None: the paper's
+        controller.
 
     Every usable answer is checked before it is applied: an INACCURATE one only when its
     plan meets the constraints and terminal conditions (`check_plan`, through the same
@@ -284,6 +291,7 @@ class VelocityFormMPC:
         scheduling_iterations: int = 1,
         kernels: bool = False,
         kernels_after: int = KERNELS_AFTER,
+        hold_model: Vehicle | None = None,
     ):
         self.vehicle, self.reference, self.Ts = vehicle, reference, float(Ts)
         self.N, self.Nu, self.weights, self.limits = N, Nu, weights, limits
@@ -294,6 +302,14 @@ class VelocityFormMPC:
             solve = CvxpySolve()
         self.solve = solve
         self._Bnu = Bnu = Ts * vehicle.M_inv
+        #: the vehicle whose M gives B on this step (`hold_model` on the Q2 steps)
+        self._input_model = vehicle
+        self.hold_model = hold_model
+        if hold_model is not None:
+            if formulation != "condensed" or scheduling != "frozen":
+                raise ValueError("a hold_model needs the condensed formulation and frozen "
+                                 "scheduling")
+            self._Bnu_of = {False: Bnu, True: Ts * hold_model.M_inv}
         self.gov_limits = gov_limits = limits.tightened(governor_margin)
         self._boxed = boxed = bool(np.any(np.isfinite(limits.box_lo))
                                    or np.any(np.isfinite(limits.box_hi)))
@@ -440,7 +456,7 @@ class VelocityFormMPC:
         """Eq. (16) at ``x`` (`lpv_model`, or its compiled twin) and whether ``Ad`` is known
         to be far from singular (then `ad_message` has nothing to say; False: ask it)."""
         if self._lpv_kernel is None:
-            return lpv_model(self.vehicle, x, self.Ts), False
+            return lpv_model(self.vehicle, x, self.Ts, self._input_model), False
         from auvctl.controller.fast_kernel import frozen_model
 
         return frozen_model(self._lpv_kernel, self.vehicle, x, self.Ts, self._Bnu)
@@ -549,6 +565,10 @@ class VelocityFormMPC:
         self._steps += 1
         y_d = self.reference.at_step(k)
         _, use_Q2 = select_Q(y_d, self.reference.at_step(k - 1), self.weights)
+        if self.hold_model is not None:
+            # the condensed QPs take B with the step's model, so switching is free
+            self._input_model = self.hold_model if use_Q2 else self.vehicle
+            self._Bnu = self._Bnu_of[bool(use_Q2)]
         model, far_from_singular = self._model(x)
         y_goal, stage_refs = self.horizon_references(k) if self.preview else (y_d, None)
         schedule = self.stage_schedule(model, x, x_prev)
