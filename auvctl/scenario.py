@@ -251,8 +251,7 @@ class ControllerSettings(StrictModel):
     (Algorithm 1's ``Q2`` steps: the docked hold), as multipliers on the vehicle's
     (default: the vehicle's own, the paper's). Fewer kilograms in ``B`` make the hold
     correct less per step: gain margin against a plant lighter than the model. The
-    proposed controller's, on the condensed QPs with frozen scheduling; the baseline
-    ignores it."""
+    proposed controller's, with frozen scheduling; the baseline ignores it."""
 
     @model_validator(mode="after")
     def _check(self) -> ControllerSettings:
@@ -584,14 +583,9 @@ class Scenario(StrictModel):
         if hold.is_model:
             return self
         key = "controller.hold_mass." + next(k for k, v in hold.model_dump().items() if v != 1)
-        if self.controller.type == "velocity":
-            # the sparse CVXPY problems are compiled with one B, and the predicted
-            # schedule's stage matrices keep the first one
-            if self.solver.formulation != "condensed":
-                raise KeyedValueError(key, 'needs solver.formulation = "condensed" (or '
-                                           "--fast): the sparse problems have one B")
-            if self.controller.scheduling != "frozen":
-                raise KeyedValueError(key, 'needs controller.scheduling = "frozen"')
+        if self.controller.type == "velocity" and self.controller.scheduling != "frozen":
+            # the predicted schedule's stage matrices keep the B they were built with
+            raise KeyedValueError(key, 'needs controller.scheduling = "frozen"')
         try:
             model = load_vehicle(self.vehicle)
         except (InputError, OSError):

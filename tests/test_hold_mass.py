@@ -1,6 +1,6 @@
 """The hold's mass matrix (``[controller.hold_mass]``, README "Robustness"): on the steps of
 a constant reference the input matrix is ``B = [0; Ts M_h^-1]`` with a scaled mass matrix,
-checked by hand from Table I in the QPs both condensed paths solve; the moving reference
+checked by hand from Table I in the QPs every solver path solves; the moving reference
 keeps the paper's ``B``; validation; and the hold it makes stable on a plant whose sway-yaw
 mode is lighter than the model's (Monte Carlo draw 35 of the README's study)."""
 
@@ -61,8 +61,8 @@ def _first_prediction(overrides: list[str], k: int):
         Mh, dtau)
 
 
-@pytest.mark.parametrize("path", [["solver.formulation=condensed"], FAST],
-                         ids=["condensed-clarabel", "fast"])
+@pytest.mark.parametrize("path", [[], ["solver.formulation=condensed"], FAST],
+                         ids=["sparse-clarabel", "condensed-clarabel", "fast"])
 def test_the_hold_predicts_with_the_hold_mass_and_tracking_with_the_vehicles(path):
     dnu, with_M, with_Mh = _first_prediction([*HOLD, *path], HOLDING)
     np.testing.assert_allclose(dnu, with_Mh, atol=1e-6)
@@ -109,7 +109,6 @@ def test_a_hold_mass_that_is_not_positive_definite_names_its_key():
      "unknown key"),  # damping is not in B
     (["controller.hold_mass.added_mass=0.1", *FAST], "controller.hold_mass.added_mass",
      "positive definite"),
-    (HOLD, "controller.hold_mass.added_mass", "condensed"),  # the sparse problems
     ([*HOLD, *FAST, "controller.scheduling=predicted"], "controller.hold_mass.added_mass",
      "frozen"),
 ])

@@ -57,12 +57,17 @@ class VelocityFormPrediction:
     N, Nu : int
         Prediction and control horizons.
     Bnu : (6, 6) array
-        ``Ts M^-1`` (constant, so not a parameter).
+        ``Ts M^-1`` (constant, so not a parameter, unless ``variable_b``).
     limits : ConstraintSet
+    scheduled : bool
+        Stage matrices as parameters (``controller.scheduling = "predicted"``).
+    variable_b : bool
+        ``B`` a parameter too, written by `update` from the step's model
+        (``controller.hold_mass`` switches it); False: ``Bnu`` compiled in (the paper).
     """
 
     def __init__(self, N: int, Nu: int, Bnu: Array, limits: ConstraintSet,
-                 scheduled: bool = False):
+                 scheduled: bool = False, variable_b: bool = False):
         self.N, self.Nu = N, Nu
         self.scheduled = scheduled
         n = Nu  # steps carried as variables
@@ -93,6 +98,10 @@ class VelocityFormPrediction:
 
         dtau, dnu, e = self.dtau, self.dnu, self.e
         BT = (Bnu * self.tau_scale[None, :]).T  # (B diag(tau_max))^T acts on scaled rows
+        self.BT = None
+        if variable_b:
+            self.BT = cp.Parameter((6, 6), name="BT", value=BT)
+            BT = self.BT
         # Delta eta(k+j|k) = y(k+j|k) - y(k+j-1|k): the outputs are running sums
         deta = cp.vstack([e[0] - self.e_k, e[1:] - e[:-1]]) if n > 1 else (
             cp.reshape(e[0] - self.e_k, (1, 6), order="C"))
@@ -195,6 +204,8 @@ class VelocityFormPrediction:
         set_parameter(self.TsJ1_T, model.TsJ1.T)
         set_parameter(self.TsJ2_T, model.TsJ2.T)
         set_parameter(self.Ad_T, model.Ad.T)
+        if self.BT is not None:
+            set_parameter(self.BT, (model.Bnu * self.tau_scale[None, :]).T)
         set_parameter(self.dx1_free, free)
         set_parameter(self.e_k, x[:6] - eta_ref)
         set_parameter(self.theta_ref, float(eta_ref[4]))
@@ -240,6 +251,8 @@ class ReachableReferenceProblem:
         Weight of the plan regulariser (dimensionless; ``r`` moves by about ``eps``).
     scheduled : bool
         Stage matrices as parameters (``controller.scheduling = "predicted"``).
+    variable_b : bool
+        ``B`` as a parameter (see `VelocityFormPrediction`).
 
     With ``controller.preview`` the controller passes ``y^d(k+N)`` for ``y_d``: the answer
     is then the reachable terminal reference ``r_N(k)`` nearest the reference of the end
@@ -247,8 +260,9 @@ class ReachableReferenceProblem:
     """
 
     def __init__(self, N: int, Nu: int, Bnu: Array, limits: ConstraintSet, P: Array,
-                 eps: float = 1e-8, scheduled: bool = False):
-        self.prediction = pred = VelocityFormPrediction(N, Nu, Bnu, limits, scheduled)
+                 eps: float = 1e-8, scheduled: bool = False, variable_b: bool = False):
+        self.prediction = pred = VelocityFormPrediction(N, Nu, Bnu, limits, scheduled,
+                                                        variable_b)
         self.d = cp.Variable(6, name="r_minus_yd")  # r - y^d(k)
         self.y_d = cp.Parameter(6, name="y_d")
         cons = [*pred.constraints, pred.e_N == self.d]  # y(k+N|k) = r, outputs rel. to y^d
@@ -314,11 +328,14 @@ class WorkspaceRecoveryProblem:
         ``w`` above (dimensionless).
     eps : float
         Weight of the plan regulariser, as in `ReachableReferenceProblem`.
+    variable_b : bool
+        ``B`` as a parameter (see `VelocityFormPrediction`).
     """
 
     def __init__(self, N: int, Nu: int, Bnu: Array, limits: ConstraintSet, P: Array,
-                 weight: float = 1e-4, eps: float = 1e-8):
-        self.prediction = pred = VelocityFormPrediction(N, Nu, Bnu, limits)
+                 weight: float = 1e-4, eps: float = 1e-8, variable_b: bool = False):
+        self.prediction = pred = VelocityFormPrediction(N, Nu, Bnu, limits,
+                                                        variable_b=variable_b)
         self.d = cp.Variable(6, name="r_minus_yd")
         self.s = cp.Variable(3, nonneg=True, name="box_excess")  # m outside, per axis
         self.y_d = cp.Parameter(6, name="y_d")
@@ -370,6 +387,8 @@ class VelocityMPCProblem:
         variables with a parameter vector, so the problem stays DPP.
     scheduled : bool
         Stage matrices as parameters (``controller.scheduling = "predicted"``).
+    variable_b : bool
+        ``B`` as a parameter (see `VelocityFormPrediction`).
 
     **Recursive feasibility** (the paper's proof, Step I), preview or not. Let
     ``Delta U(k)`` be a feasible plan of (20) or (22) at ``k``. The shifted plan
@@ -392,8 +411,10 @@ class VelocityMPCProblem:
     """
 
     def __init__(self, N: int, Nu: int, Bnu: Array, limits: ConstraintSet, Q1: Array,
-                 Q2: Array, R: Array, preview: bool = False, scheduled: bool = False):
-        self.prediction = pred = VelocityFormPrediction(N, Nu, Bnu, limits, scheduled)
+                 Q2: Array, R: Array, preview: bool = False, scheduled: bool = False,
+                 variable_b: bool = False):
+        self.prediction = pred = VelocityFormPrediction(N, Nu, Bnu, limits, scheduled,
+                                                        variable_b)
         self.N = N
         self.preview = preview
         # Algorithm 1 switches Q between Q1 and Q2: Q = a1 Q1 + a2 Q2 with the selector

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -256,9 +257,9 @@ class VelocityFormMPC:
         ``controller.hold_mass``: on the steps where Algorithm 1 takes ``Q2`` (a constant
         reference: the docked hold) every prediction's input matrix is
         ``B = [0; Ts M_h^-1]`` with ``hold_model``'s ``M``; ``Ad``, and ``B`` on the
-        other steps, keep ``vehicle``'s. Needs the condensed formulation and frozen
-        scheduling (whose QPs take ``B`` with each step's model). None: the paper's
-        controller.
+        other steps, keep ``vehicle``'s. The condensed QPs take ``B`` with each step's
+        model; the sparse ones then carry it as a parameter. Needs frozen scheduling.
+        None: the paper's controller.
 
     Every usable answer is checked before it is applied: an INACCURATE one only when its
     plan meets the constraints and terminal conditions (`check_plan`, through the same
@@ -306,9 +307,8 @@ class VelocityFormMPC:
         self._input_model = vehicle
         self.hold_model = hold_model
         if hold_model is not None:
-            if formulation != "condensed" or scheduling != "frozen":
-                raise ValueError("a hold_model needs the condensed formulation and frozen "
-                                 "scheduling")
+            if scheduling != "frozen":
+                raise ValueError("a hold_model needs frozen scheduling")
             self._Bnu_of = {False: Bnu, True: Ts * hold_model.M_inv}
         self.gov_limits = gov_limits = limits.tightened(governor_margin)
         self._boxed = boxed = bool(np.any(np.isfinite(limits.box_lo))
@@ -333,11 +333,14 @@ class VelocityFormMPC:
                 WorkspaceRecoveryProblem,
             )
 
+            # with a hold_model B is a parameter, written from each step's model
+            var_b = hold_model is not None
             self.governor = ReachableReferenceProblem(N, Nu, Bnu, gov_limits, weights.P,
-                                                      scheduled=scheduled)
+                                                      scheduled=scheduled, variable_b=var_b)
             self.mpc = VelocityMPCProblem(N, Nu, Bnu, limits, weights.Q1, weights.Q2,
-                                          weights.R, preview=preview, scheduled=scheduled)
-            recovery = WorkspaceRecoveryProblem
+                                          weights.R, preview=preview, scheduled=scheduled,
+                                          variable_b=var_b)
+            recovery = partial(WorkspaceRecoveryProblem, variable_b=var_b)
         else:
             raise ValueError(f"unknown formulation {formulation!r}")
         # (20) when the box is out of reach; compiled on its first use only
@@ -566,7 +569,7 @@ class VelocityFormMPC:
         y_d = self.reference.at_step(k)
         _, use_Q2 = select_Q(y_d, self.reference.at_step(k - 1), self.weights)
         if self.hold_model is not None:
-            # the condensed QPs take B with the step's model, so switching is free
+            # the QPs take B with the step's model (the sparse ones as a parameter)
             self._input_model = self.hold_model if use_Q2 else self.vehicle
             self._Bnu = self._Bnu_of[bool(use_Q2)]
         model, far_from_singular = self._model(x)
