@@ -48,8 +48,7 @@ def _first_prediction(overrides: list[str], k: int):
     predicted Delta nu(k+1|k), and what A_d Delta nu(k) + Ts M^-1 Delta tau(k|k) gives
     for the vehicle's M and for the hold's."""
     run = build_run(load_scenario("case2_test1", overrides))
-    Mh = load_scenario("case2_test1", HOLD + FAST).scenario.controller.hold_mass.build_vehicle(
-        run.vehicle).M
+    Mh = run.controller.hold_model.M  # Table I's, by hand: the first test
     x_prev = np.array([20.0, 30.0, 0.0, 0.0, 0.0, 0.0, 0.3, 0.05, 0.0, 0.0, 0.0, 0.02])
     x = x_prev + np.concatenate((0.1 * x_prev[6:], [0.01, 0.002, 0.0, 0.0, 0.0, 0.003]))
     tau_prev = np.array([20.0, 5.0, -59.0, 0.0, -81.0, 3.0])
