@@ -1,5 +1,6 @@
-"""``auvctl ros control`` and ``auvctl ros sim``: the faces of the two nodes (registered on
-the main app by `auvctl.cli`). Everything after ``--ros-args`` goes to rclpy."""
+"""``auvctl ros control`` and ``auvctl ros sim``: the command line of the two ROS 2 nodes of
+`auvctl.ros` (registered on the main app by `auvctl.cli`). Everything after ``--ros-args``
+goes to rclpy."""
 
 from __future__ import annotations
 
@@ -9,11 +10,24 @@ from typing import Annotated, Any
 import typer
 from rich.markup import escape
 
-from auvctl import cli as _cli
+from auvctl.cli.common import (
+    EXIT_FAILED,
+    EXIT_INTERRUPTED,
+    Reporter,
+    SetOption,
+    check_writable,
+    err,
+    fail,
+    load_scenario_or_log,
+    paragraphs,
+    print_summary,
+    user_errors,
+    warn,
+)
 
 ros_app = typer.Typer(
     name="ros",
-    help=_cli._paragraphs(
+    help=paragraphs(
         "Run the controller or the plant as ROS 2 nodes (needs the \\[ros] extra or a ROS 2 "
         "installation's rclpy).",
         "ROS arguments follow --ros-args, e.g. --ros-args -p frames:=enu -p use_sim_time:=true",
@@ -32,7 +46,7 @@ ScenarioArg = Annotated[
 def _ros_args(ctx: typer.Context) -> list[str]:
     args = list(ctx.args)
     if args and "--ros-args" not in args:
-        _cli.fail(f"unexpected arguments {' '.join(args)!r}; ROS arguments go after "
+        fail(f"unexpected arguments {' '.join(args)!r}; ROS arguments go after "
                   "--ros-args")
     return args[args.index("--ros-args"):] if args else []
 
@@ -41,9 +55,9 @@ def _loader(scenario: str, overrides: list[str]) -> Any:
     """``loaded_for(Ts)``: the scenario with the ROS parameter ``Ts`` applied, if given."""
     def loaded_for(Ts: float | None) -> Any:
         extra = [] if Ts is None else [f"simulation.Ts={Ts!r}"]
-        loaded = _cli._load(scenario, overrides + extra, None)
+        loaded = load_scenario_or_log(scenario, overrides + extra, None)
         for w in loaded.warnings:
-            _cli.warn(f"{loaded.source}: {w}")
+            warn(f"{loaded.source}: {w}")
         return loaded
     return loaded_for
 
@@ -57,9 +71,9 @@ def _require() -> None:
 @ros_app.command("control", context_settings=_EXTRA,
                  help="Node auvctl_controller: odometry in; wrench, reference, reachable, "
                       "predicted_path and diagnostics out; goal redirects to a docking pose.")
-def control(ctx: typer.Context, scenario: ScenarioArg, set_: _cli.SetOption = None) -> None:
+def control(ctx: typer.Context, scenario: ScenarioArg, set_: SetOption = None) -> None:
     ros_args = _ros_args(ctx)
-    with _cli.user_errors():
+    with user_errors():
         _require()
         from auvctl.ros.controller_node import run_controller
 
@@ -68,7 +82,7 @@ def control(ctx: typer.Context, scenario: ScenarioArg, set_: _cli.SetOption = No
         try:
             run_controller(loaded_for, ros_args)
         except ValueError as exc:  # a bad ROS parameter
-            _cli.fail(str(exc))
+            fail(str(exc))
 
 
 @ros_app.command("sim", context_settings=_EXTRA,
@@ -77,14 +91,14 @@ def control(ctx: typer.Context, scenario: ScenarioArg, set_: _cli.SetOption = No
 def sim(
     ctx: typer.Context,
     scenario: ScenarioArg,
-    set_: _cli.SetOption = None,
+    set_: SetOption = None,
     output: Annotated[Path | None, typer.Option("--output", "-o", help="Log file to write "
                       "(default outputs/<scenario name>-ros.h5).", show_default=False)] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress, no summary.")]
     = False,
 ) -> None:
     ros_args = _ros_args(ctx)
-    with _cli.user_errors():
+    with user_errors():
         _require()
         from auvctl.log import write_log
         from auvctl.ros.plant_node import annotate_log, run_plant
@@ -92,25 +106,25 @@ def sim(
         loaded_for = _loader(scenario, list(set_ or []))
         s = loaded_for(None).scenario
         path = output if output is not None else Path("outputs") / f"{s.name}-ros.h5"
-        _cli._check_writable(path)
+        check_writable(path)
         if not quiet:
-            _cli.err.print(f"auvctl_plant: [bold]{escape(s.name)}[/], {s.simulation.steps} "
+            err.print(f"auvctl_plant: [bold]{escape(s.name)}[/], {s.simulation.steps} "
                            "steps in lock-step; waiting for a controller node")
         try:
-            with _cli._Reporter(s.name, s.simulation.steps, s.simulation.Ts, quiet) as rep:
+            with Reporter(s.name, s.simulation.steps, s.simulation.Ts, quiet) as rep:
                 result, stats = run_plant(loaded_for, ros_args, on_step=rep)
         except ValueError as exc:
-            _cli.fail(str(exc))
+            fail(str(exc))
         except KeyboardInterrupt:
-            _cli.fail("interrupted before the first step; no log written",
-                      _cli.EXIT_INTERRUPTED)
+            fail("interrupted before the first step; no log written",
+                      EXIT_INTERRUPTED)
         if result is None:
-            _cli.fail("no controller node subscribed odometry and published wrench within "
-                      "startup_timeout", _cli.EXIT_FAILED)
+            fail("no controller node subscribed odometry and published wrench within "
+                      "startup_timeout", EXIT_FAILED)
         write_log(result, path)
         annotate_log(path, stats)
     lat = stats.latency()
-    _cli.err.print(
+    err.print(
         f"lock-step: {int(lat['steps'])} wrenches, {len(stats.timeouts)} timed out, "
         f"{len(stats.rejected)} rejected"
         + (f", step 0 re-sent {stats.resends} times" if stats.resends else "")
@@ -120,11 +134,11 @@ def sim(
         f"{1e3 * lat.get('added_median', float('nan')):.2f} ms, p99 "
         f"{1e3 * lat.get('added_p99', float('nan')):.2f} ms")
     if result.stop_reason.startswith("interrupted"):
-        _cli.err.print(f"[yellow]{escape(result.stop_reason)}: partial log ({result.n} rows, "
+        err.print(f"[yellow]{escape(result.stop_reason)}: partial log ({result.n} rows, "
                        f"complete = false) written to {escape(str(path))}[/]")
-        raise typer.Exit(_cli.EXIT_INTERRUPTED)
+        raise typer.Exit(EXIT_INTERRUPTED)
     if not quiet:
-        _cli._print_summary(result, path)
+        print_summary(result, path)
     if not result.complete:
-        _cli.fail(f"the run stopped early: {result.stop_reason}; partial log written to "
-                  f"{path}", _cli.EXIT_FAILED)
+        fail(f"the run stopped early: {result.stop_reason}; partial log written to "
+                  f"{path}", EXIT_FAILED)

@@ -1,0 +1,327 @@
+"""What the commands of ``auvctl`` share: the consoles, the exit codes, user errors and
+warnings, loading a scenario, the output path and its writability, the progress of a run,
+its summary table, and the process exit.
+
+Exit codes: 0 success; 1 a run stopped early (diverged) or a sweep or montecarlo run
+failed; 2 a user error (bad scenario, missing or bad file, bad option), reported as one
+message without a traceback; 130 interrupted by Ctrl-C (the partial log is kept).
+
+Nothing here imports numpy or the solvers at load time: the command line must start fast,
+and `one_blas_thread` must run before numpy loads.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+import time
+import warnings
+from collections import Counter
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.markup import escape
+from rich.progress import (
+    BarColumn,
+    Progress,
+    TaskProgressColumn,
+    TextColumn,
+    TimeRemainingColumn,
+)
+from rich.table import Table
+
+from auvctl.errors import AuvctlError
+
+#: exit codes (also in the module docstring and the README)
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+
+
+def paragraphs(*texts: str) -> str:
+    """Help text of several paragraphs (rich help keeps single newlines, so each paragraph
+    is one string)."""
+    return "\n\n".join(texts)
+
+
+out = Console(highlight=False)
+# messages are never wrapped: a path or key split over two lines cannot be copied
+err = Console(stderr=True, highlight=False, soft_wrap=True)
+
+FastOption = Annotated[
+    bool,
+    typer.Option("--fast", help="The fastest solver option that meets the acceptance "
+                 "figures (same as --set solver.preset=fast: DAQP on the condensed QPs, "
+                 "directly; needs auvctl\\[solvers])."),
+]
+
+
+def with_fast(overrides: list[str] | None, fast: bool) -> list[str]:
+    """The ``--set`` overrides, with ``solver.preset=fast`` first when ``--fast`` is given
+    (first: an explicit ``--set solver.preset=...`` decides)."""
+    return (["solver.preset=fast"] if fast else []) + list(overrides or [])
+
+
+@contextlib.contextmanager
+def user_errors() -> Iterator[None]:
+    """Turn an `AuvctlError` into one message on stderr and exit code 2."""
+    try:
+        yield
+    except AuvctlError as exc:
+        fail(str(exc))
+
+
+def fail(message: str, code: int = EXIT_USAGE) -> None:
+    """Print ``error: message`` in red on stderr and exit with ``code``."""
+    err.print(f"[bold red]error:[/] {escape(message)}")
+    raise typer.Exit(code)
+
+
+def warn(message: str) -> None:
+    """Print a warning in yellow on stderr."""
+    err.print(f"[yellow]warning: {escape(message)}[/]")
+
+
+def split_list(text: str) -> list[str]:
+    """Split ``a,b,[c,d]`` at the commas outside brackets and quotes: ``a``, ``b``,
+    ``[c,d]`` (so vector values can be given to ``--values``)."""
+    items, depth, quote, cur = [], 0, "", []
+    for ch in text:
+        if quote:
+            quote = "" if ch == quote else quote
+        elif ch in "\"'":
+            quote = ch
+        elif ch in "[{":
+            depth += 1
+        elif ch in "]}":
+            depth -= 1
+        elif ch == "," and depth == 0:
+            items.append("".join(cur).strip())
+            cur = []
+            continue
+        cur.append(ch)
+    items.append("".join(cur).strip())
+    return [i for i in items if i]
+
+
+SetOption = Annotated[
+    list[str] | None,
+    typer.Option("--set", "-s", metavar="KEY=VALUE",
+                 help="Override a scenario key (dotted key, TOML value), repeatable: "
+                      "--set controller.R=0.5 --set disturbance.waves.enabled=false"),
+]
+
+
+class Reporter:
+    """Progress of a run: a live rich bar on a terminal, a line every 10 % otherwise."""
+
+    def __init__(self, name: str, steps: int, Ts: float, quiet: bool):
+        self.steps, self.Ts, self.quiet = steps, Ts, quiet
+        self.duration = steps * Ts
+        self.live = err.is_terminal and not quiet
+        self.t0 = time.perf_counter()
+        self.last = 0.0
+        self.next_line = 0.0  # the first line says the control loop has started
+        self.progress: Progress | None = None
+        if self.live:
+            self.progress = Progress(
+                TextColumn("[bold]{task.description}"),
+                BarColumn(),
+                TaskProgressColumn(),
+                TextColumn("t = {task.fields[t]:.1f} / {task.fields[duration]:g} s"),
+                TextColumn("{task.fields[rate]:.0f} steps/s"),
+                TextColumn("ETA"),
+                TimeRemainingColumn(),
+                TextColumn("solve {task.fields[solve]:.1f} ms"),
+                console=err,
+            )
+            self.task = self.progress.add_task(name, total=steps + 1, t=0.0,
+                                               duration=self.duration, rate=0.0, solve=0.0)
+
+    def __enter__(self) -> Reporter:
+        self.t0 = time.perf_counter()
+        if self.progress is not None:
+            self.progress.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.progress is not None:
+            self.progress.stop()
+
+    def __call__(self, k: int, n: int, t: float, step: Any, seconds: float) -> None:
+        if self.quiet:
+            return
+        now = time.perf_counter()
+        done = k + 1
+        rate = done / max(now - self.t0, 1e-9)
+        solve_ms = 1e3 * sum(rec.time for rec in step.solves.values())
+        if self.progress is not None:
+            # redrawing costs time; ~20 updates a second are enough to read
+            if now - self.last >= 0.05 or done == n:
+                self.last = now
+                self.progress.update(self.task, completed=done, t=t, rate=rate,
+                                     solve=solve_ms)
+        elif done / n >= self.next_line or done == n:
+            self.next_line += 0.1
+            eta = (n - done) / rate
+            err.print(f"  t = {t:.1f} / {self.duration:g} s  {100 * done / n:3.0f} %  "
+                      f"{rate:.0f} steps/s  ETA {eta:.0f} s  solve {solve_ms:.1f} ms")
+
+
+def print_summary(result: Any, log: Path) -> None:
+    from auvctl.metrics import summarize, summary_rows
+
+    table = Table(title=f"{result.metadata.get('scenario_name', '')}: summary",
+                  title_justify="left")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    table.add_column("unit")
+    for label, value, unit in summary_rows(summarize(result)):
+        table.add_row(escape(label), value, unit)
+    out.print(table)
+    out.print(f"log written to [bold]{escape(str(log))}[/]", soft_wrap=True)
+
+
+def check_writable(path: Path) -> None:
+    """Fail now, not after a long run, when the log cannot be written."""
+    folder = path.parent
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        fail(f"{folder}: cannot create the output folder ({exc.strerror or exc})")
+    if not os.access(folder, os.W_OK):
+        fail(f"{folder}: the output folder is not writable")
+    if path.is_dir():
+        fail(f"{path}: is a folder; give a file name for the log")
+
+
+def output_path(output: Path | None, name: str, from_log: Path | None) -> Path:
+    if output is not None and output.is_dir():
+        return output / f"{name}.h5"
+    if output is not None:
+        return output
+    path = Path("outputs") / f"{name}.h5"
+    if from_log is not None and path.resolve() == from_log.resolve():
+        path = path.with_name(f"{name}-rerun.h5")  # never overwrite the log being re-run
+    return path
+
+
+LATEST = "run.h5"
+
+
+def link_latest(path: Path) -> None:
+    """Point ``outputs/run.h5`` at the newest default log, so that ``auvctl plot
+    outputs/run.h5`` shows the last simulation whatever its scenario."""
+    latest = path.with_name(LATEST)
+    if latest.resolve() == path.resolve():
+        return
+    tmp = latest.with_name(f".{LATEST}.{os.getpid()}.tmp")
+    try:
+        tmp.unlink(missing_ok=True)
+        os.symlink(path.name, tmp)
+        os.replace(tmp, latest)
+    except OSError:  # no symlinks here (some file systems): keep the logs, skip the link
+        tmp.unlink(missing_ok=True)
+
+
+def load_scenario_or_log(scenario: str | None, overrides: list[str], from_log: Path | None) -> Any:
+    from auvctl.scenario import load_scenario
+
+    if from_log is not None:
+        from auvctl.log import scenario_from_log
+
+        return scenario_from_log(from_log, overrides)
+    return load_scenario(str(scenario), overrides)
+
+
+def warn_solver_faults(result: Any) -> None:
+    """Say on stderr, also with --quiet, when solves were replaced by fallbacks and when
+    the run was degraded (no plan left, the input held): the run completed, but not as
+    the controller meant it to."""
+    counts = {qp: c for qp, c in result.fallback_count().items() if c}
+    if counts:
+        each = ", ".join(f"{qp} {c}" for qp, c in counts.items())
+        warn(f"solver fallbacks on {result.fallback_steps()} of {result.n} steps ({each}; "
+             "see /solver/<qp>/fallback and /solver/<qp>/message in the log)")
+    degraded = int(result.degraded.sum())
+    if degraded:
+        warn(f"degraded run: on {degraded} of {result.n} steps no plan was left and the "
+             "previous input was held (see /state/degraded in the log)")
+
+
+def report_warnings(caught: list[warnings.WarningMessage]) -> None:
+    # a solver warning may come every step: say each once, with its count
+    counts = Counter(f"{w.category.__name__}: {w.message}" for w in caught)
+    for msg, n in counts.items():
+        warn(msg + (f" ({n} times)" if n > 1 else ""))
+
+
+#: BLAS thread pools the command line sizes to one thread (unless the user set them)
+BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OMP_NUM_THREADS")
+
+
+def one_blas_thread() -> None:
+    """One BLAS thread per process, unless the environment says otherwise.
+
+    The controllers' matrices are small (48 x 48 at most): a BLAS product of that size gains
+    nothing from threads, while the threads' spinning competes with the simulation for the
+    cores, and with each other (numpy and scipy each bundle an OpenBLAS with its own pool)
+    and with the workers of a sweep. Measured on Case 1 ``--fast``: 5 % less wall time on
+    2 cores, and without the occasional millisecond stalls. It must run before numpy is
+    imported, as BLAS reads it once at load; sweep workers inherit it.
+    """
+    for var in BLAS_THREAD_VARS:
+        os.environ.setdefault(var, "1")
+
+
+def exit_code_of(code: object) -> int:
+    """The process exit code ``sys.exit(code)`` gives: 0 for None, the int, else 1 (the
+    value is printed to stderr)."""
+    if code is None:
+        return 0
+    if isinstance(code, int):
+        return code
+    print(code, file=sys.stderr)
+    return 1
+
+
+def teardown_needed() -> str:
+    """Why the interpreter's normal exit is still needed after a command ("" when it is
+    not): another thread or a child process left running, whose joins and terminations
+    run at exit; a tracer, profiler or coverage, which writes its data then; or rclpy."""
+    import threading
+
+    if threading.active_count() > 1:
+        return "a thread is running"
+    mp = sys.modules.get("multiprocessing")
+    if mp is not None and mp.active_children():
+        return "a child process is running"
+    if sys.gettrace() is not None or sys.getprofile() is not None or "coverage" in sys.modules:
+        return "a tracer or profiler is active"
+    if "rclpy" in sys.modules:
+        return "ROS 2 was loaded (its middleware cleans up in the C++ exit handlers)"
+    return ""
+
+
+def exit_now(code: object) -> None:
+    """End the process with ``code`` once the command is done, without the interpreter's
+    teardown when nothing needs it (`teardown_needed`).
+
+    The teardown frees every object of some 950 modules; with numba's compiler loaded (the
+    fast path, the compiled plant) it took 0.3-0.4 s of a 2.6-s ``simulate --fast`` of
+    Case 1, after the log was written. Like mypy's ``hard_exit``: the output streams and
+    logging are flushed first, the exit code is the same, and the files the commands write
+    are closed (and renamed into place) before they return.
+    """
+    status = exit_code_of(code)
+    if teardown_needed():
+        sys.exit(status)
+    import logging
+
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(status)

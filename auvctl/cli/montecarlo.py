@@ -1,0 +1,143 @@
+"""``auvctl montecarlo``: a scenario for random draws of some of its keys."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich import box
+from rich.console import Console
+from rich.markup import escape
+from rich.table import Table
+
+from auvctl.cli.common import (
+    FastOption,
+    SetOption,
+    out,
+    paragraphs,
+    user_errors,
+    warn,
+    with_fast,
+)
+from auvctl.cli.studies import SchedulerOption, WorkersOption, fail_on_failed_runs, fmt, run_study
+
+HELP = paragraphs(
+    "Run a scenario for random draws of some of its keys, and compare variants.",
+    "Each --vary KEY=LO:HI key is drawn uniformly in [LO, HI] (an integer key in LO..HI) "
+    "for each of --draws draws, reproducibly from --seed; --seeds-vary draws the wave "
+    "seed too. With --compare KEY=VALUE every draw runs a second time with that "
+    "override (the same plant and waves). Runs go to <output>/runs/ on local processes "
+    "or a Dask cluster; runs already complete there are reused. Writes "
+    "<output>/summary.csv (one row per run: drawn values, variant, every metric) and "
+    "<output>/robustness.png (each metric's distribution per variant, with its "
+    "acceptance bound), and prints the success rate (completed, docked within 0.01 m "
+    "and 0.005 rad) with the median and worst of each metric. A draw of plant.* keys "
+    "that is no physical vehicle (M = M_RB + M_A not positive definite) is not a test "
+    "of the controller: it is reported (status 'rejected' in summary.csv, left out of "
+    "the success rate) and replaced by the next draw of the same stream, so that "
+    "--draws physical plants run; every physical draw keeps its index, values and log "
+    "name. A [plant] gets the RK4 sub-steps its stiffness needs (simulation.substeps "
+    "is a lower bound). Exit code 1 if some run failed (the others still run).",
+)
+EPILOG = (
+    "[bold]Examples[/]\n\n"
+    "auvctl montecarlo case1_spiral --draws 100 --vary plant.scale.added_mass=0.7:1.3 "
+    "--vary plant.scale.damping=0.7:1.3 --seeds-vary --compare controller.type=baseline\n\n"
+    "auvctl montecarlo case2_test1 --draws 5 --vary sigma=0.5:2 --set simulation.duration=60"
+)
+
+
+def montecarlo(
+    scenario: Annotated[
+        str, typer.Argument(metavar="SCENARIO", help="Scenario TOML file or shipped name.")
+    ] = "case1_spiral",
+    draws: Annotated[int, typer.Option("--draws", "-n", help="Number of draws (of physical "
+                                       "plants: unphysical ones are redrawn).")] = 10,
+    vary: Annotated[
+        list[str] | None,
+        typer.Option("--vary", metavar="KEY=LO:HI", help="A scalar key (dotted, or a short "
+                     "name such as R or sigma) drawn uniformly in [LO, HI]; repeatable.",
+                     show_default=False),
+    ] = None,
+    seeds_vary: Annotated[bool, typer.Option("--seeds-vary", help="Draw the wave seed "
+                                             "(simulation.seed) too.")] = False,
+    compare: Annotated[
+        list[str] | None,
+        typer.Option("--compare", metavar="KEY=VALUE", help="Run every draw again with this "
+                     "override (e.g. controller.type=baseline); repeatable, all together "
+                     "make the second variant.", show_default=False),
+    ] = None,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the draws (not the wave "
+                                      "seed).")] = 0,
+    workers: WorkersOption = None,
+    scheduler: SchedulerOption = None,
+    set_: SetOption = None,
+    outdir: Annotated[
+        Path | None,
+        typer.Option("--output", "-o", help="Output folder. Default: "
+                     "outputs/montecarlo-<scenario>.", show_default=False),
+    ] = None,
+    fast: FastOption = False,
+) -> None:
+    """Monte Carlo robustness study of a scenario."""
+    with user_errors():
+        from auvctl.montecarlo import default_outdir, run_montecarlo
+
+        res = run_study("montecarlo", outdir or default_outdir(scenario),
+                         lambda on_run: run_montecarlo(
+                             scenario=scenario, vary=list(vary or []), draws=draws,
+                             seed=seed, seeds_vary=seeds_vary, compare=list(compare or []),
+                             overrides=with_fast(set_, fast), workers=workers,
+                             scheduler=scheduler, outdir=outdir, progress=on_run))
+    for w in res.warnings:
+        warn(w)
+    _print_montecarlo(res)
+    if res.rejected:
+        k = len(res.rejected)
+        out.print(f"{k} of {res.draws + k} draws were no physical vehicle (M not positive "
+                  f"definite) and were redrawn: draw(s) "
+                  f"{', '.join(str(d) for d, _ in res.rejected)}; rows with status "
+                  "'rejected' in summary.csv", soft_wrap=True)
+    fail_on_failed_runs(res)
+
+
+def _print_montecarlo(res: Any) -> None:
+    from auvctl.metrics import label, unit
+
+    table = Table(title=f"Monte Carlo: {res.draws} draw(s) of {', '.join(res.keys)}",
+                  title_justify="left", box=box.SIMPLE_HEAD, padding=(0, 1),
+                  caption="success: the run completed and docked within the bounds of "
+                  "every docking error; median and worst over the completed runs",
+                  caption_justify="left")
+    table.add_column("metric")
+    table.add_column("unit")
+    table.add_column("bound", justify="right")
+    for s in res.stats:
+        table.add_column(f"{s.variant}\nmedian", justify="right")
+        table.add_column("worst", justify="right")
+    table.add_row("[bold]success[/]", "", "",
+                  *(c for s in res.stats for c in (
+                      f"[bold]{s.successes}/{s.runs}[/]", f"{100 * s.success_rate:.0f} %")))
+    if any(s.failed for s in res.stats):
+        table.add_row("failed or diverged", "", "",
+                      *(c for s in res.stats for c in (str(s.failed), "")))
+    for metric in res.stats[0].median:
+        if all(math.isnan(s.median[metric]) for s in res.stats):
+            continue
+        bound = res.bounds.get(metric)
+        cells = []
+        for s in res.stats:
+            worst = fmt(s.worst[metric])
+            over = bound is not None and s.worst[metric] > bound
+            cells += [fmt(s.median[metric]), f"[red]{worst}[/]" if over else worst]
+        table.add_row(label(metric).strip(), unit(metric),
+                      fmt(bound) if bound is not None else "", *cells)
+    wide = out if out.is_terminal else Console(file=out.file, width=160, highlight=False)
+    wide.print(table)
+    if res.skipped:
+        out.print(f"{res.skipped} run(s) reused from a previous study")
+    out.print(f"summary written to [bold]{escape(str(res.csv_path))}[/]", soft_wrap=True)
+    if res.plot_path is not None:
+        out.print(f"plot written to [bold]{escape(str(res.plot_path))}[/]", soft_wrap=True)

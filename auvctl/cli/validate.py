@@ -1,0 +1,82 @@
+"""``auvctl validate``: check a scenario and its vehicle file, with a short summary."""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated
+
+import typer
+from rich.markup import escape
+from rich.table import Table
+
+from auvctl.cli.common import (
+    FastOption,
+    SetOption,
+    out,
+    paragraphs,
+    user_errors,
+    warn,
+    with_fast,
+)
+
+HELP = paragraphs(
+    "Check a scenario and its vehicle file, listing every problem with its key path.",
+    "Exit code 0 when valid (with a short summary), 2 when not.",
+)
+EPILOG = (
+    "[bold]Examples[/]\n\n"
+    "auvctl validate scenarios/case1_spiral.toml\n\n"
+    "auvctl validate case2_test2 --set controller.N=30 --set workspace.x=10"
+)
+
+
+def validate(
+    scenario: Annotated[
+        str, typer.Argument(metavar="SCENARIO", help="Scenario TOML file or shipped name.")
+    ],
+    set_: SetOption = None,
+    fast: FastOption = False,
+) -> None:
+    """Check a scenario and its vehicle file."""
+    with user_errors():
+        from auvctl.controller.factory import check_solver
+        from auvctl.scenario import load_scenario
+        from auvctl.vehicle import load_vehicle
+
+        loaded = load_scenario(scenario, with_fast(set_, fast))
+        check_solver(loaded.scenario, loaded.origin)
+        vehicle = load_vehicle(loaded.scenario.vehicle)
+        from auvctl.run import scenario_substeps
+
+        substeps = scenario_substeps(loaded)  # a [plant] may need more than configured
+    for w in loaded.warnings:
+        warn(f"{loaded.source}: {w}")
+    s = loaded.scenario
+    c, sim = s.controller, s.simulation
+    ws = "none" if s.workspace is None else ", ".join(
+        f"{a} in [{lo:g}, {hi:g}] m" for a, lo, hi in zip(("x", "y", "z"), *s.workspace.bounds(),
+                                                          strict=True) if math.isfinite(hi))
+    dist = s.disturbance
+    table = Table(show_header=False, box=None, pad_edge=False)
+    table.add_column(style="bold")
+    table.add_column()
+    for k, v in (
+        ("scenario", f"{s.name} ({loaded.source})"),
+        ("vehicle", vehicle.name),
+        ("reference", s.reference.type + (", then docking" if s.reference.docking else "")),
+        ("simulation", f"{sim.duration:g} s at Ts = {sim.Ts:g} s ({sim.steps} steps), "
+                       f"{substeps} RK4 sub-steps"
+                       + (f" (raised from {sim.substeps} for the plant's stiffness)"
+                          if substeps != sim.substeps else "") + f", seed {sim.seed}"),
+        ("controller", f"{c.type}, N = {c.N}, Nu = {c.Nu}"),
+        ("solver", f"{s.solver.name}, {s.solver.formulation} QPs, through "
+                   + ("CVXPY" if s.solver.interface == "cvxpy" else "DAQP directly")
+                   + (f" (preset {s.solver.preset})" if s.solver.preset else "")),
+        ("workspace", ws or "none"),
+        ("disturbance", f"current {'on' if dist.current.enabled else 'off'}, "
+                        f"waves {'on' if dist.waves.enabled else 'off'}"),
+        ("overrides", ", ".join(loaded.overrides) or "none"),
+    ):
+        table.add_row(k, escape(v))
+    out.print("[green]valid[/]")
+    out.print(table)
