@@ -178,6 +178,8 @@ class CvxpySolve:
         CVXPY's per-solve overhead). False sends every solve through ``problem.solve``
         (the reference the tests compare with). Other solvers always use ``problem.solve``.
 
+    Notes
+    -----
     An ``optimal_inaccurate`` answer (Clarabel's "almost solved") is reported as
     INACCURATE; the controllers use it only after checking its plan (SPEC §5). So is a
     ``user_limit`` one (the iteration or time limit reached, the last iterate kept): the

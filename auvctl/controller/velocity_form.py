@@ -390,6 +390,8 @@ class VelocityMPCProblem:
     variable_b : bool
         ``B`` as a parameter (see `VelocityFormPrediction`).
 
+    Notes
+    -----
     **Recursive feasibility** (the paper's proof, Step I), preview or not. Let
     ``Delta U(k)`` be a feasible plan of (20) or (22) at ``k``. The shifted plan
     ``{Delta tau(k+1|k), ..., Delta tau(k+N_u-1|k), 0}`` keeps every input of the plan and

@@ -261,6 +261,8 @@ class VelocityFormMPC:
         model; the sparse ones then carry it as a parameter. Needs frozen scheduling.
         None: the paper's controller.
 
+    Notes
+    -----
     Every usable answer is checked before it is applied: an INACCURATE one only when its
     plan meets the constraints and terminal conditions (`check_plan`, through the same
     stage matrices as the QP); the input ``tau(k-1) + Delta tau(k|k)`` only when it is
