@@ -82,3 +82,10 @@ nav:
       - Command line: api/cli.md
       - ROS 2 adapters: api/ros.md
       - Errors and validation: api/errors.md
+
+# broken links and anchors between the pages fail the strict build
+validation:
+  omitted_files: warn
+  absolute_links: warn
+  unrecognized_links: warn
+  anchors: warn
