@@ -1,7 +1,6 @@
 site_name: auvctl
 site_description: Velocity-form LPV-MPC of the Naminow-D AUV — simulator, controller and command-line tool
 docs_dir: docs
-repo_url: ""
 strict: true
 
 theme:
