@@ -48,6 +48,7 @@ plugins:
             show_symbol_type_heading: true
             show_signature_annotations: true
             separate_signature: true
+            show_labels: false
             members_order: source
             filters: ["!^_"]
             heading_level: 2
