@@ -60,3 +60,18 @@ def test_the_readme_links_resolve():
     for target in links:
         path = target.split("#", 1)[0]
         assert (ROOT / path).exists(), target
+
+
+def test_the_readme_python_example_runs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                        capsys: pytest.CaptureFixture[str]):
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    blocks = re.findall(r"```python\n(.*?)```", text, re.S)
+    assert len(blocks) == 1
+    monkeypatch.chdir(tmp_path)  # it writes outputs/run.h5 where it runs
+    exec(compile(blocks[0], "README.md", "exec"), {})
+    assert (tmp_path / "outputs" / "run.h5").is_file()
+    # the last line it prints is docking_error_x of a 60-s run of Case 2, Test 2: the mean
+    # |x error| over its last 30 s, while the reference still moves at 0.25 m/s along the
+    # first line, so the vehicle lags it by tenths of a metre (not docked, not diverged)
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert 0.1 < float(last) < 1.0
