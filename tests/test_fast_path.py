@@ -233,7 +233,7 @@ def test_the_preset_without_daqp_names_the_key_and_the_install(monkeypatch):
         _rejected_daqp_options.cache_clear()
     no_traceback(result)
     assert result.exit_code == 2
-    assert "solver.preset:" in result.output and 'pip install "auvctl[solvers]"' in result.output
+    assert "solver.preset:" in result.output and 'pip install "daqp>=0.5"' in result.output
 
 
 def test_an_option_daqp_rejects_is_an_error_naming_solver_options():

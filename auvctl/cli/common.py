@@ -54,7 +54,7 @@ FastOption = Annotated[
     bool,
     typer.Option("--fast", help="The fastest solver option that meets the acceptance "
                  "figures (same as --set solver.preset=fast: DAQP on the condensed QPs, "
-                 "directly; needs auvctl\\[solvers])."),
+                 "directly)."),
 ]
 
 

@@ -68,7 +68,7 @@ class DirectDAQP:
 
     def __init__(self, options: dict[str, Any] | None = None, warm_start: bool = True,
                  screen: bool = True):
-        import daqp  # optional dependency: `pip install "auvctl[solvers]"`
+        import daqp  # a dependency; imported only by the direct path
 
         self._daqp = daqp
         self.options = dict(options or {})
@@ -244,7 +244,7 @@ def check_daqp(s: Scenario, source: str) -> None:
                      if s.solver.preset is not None
                      else ("solver.interface", 'interface = "direct"'))
         raise InputError(source, [Problem(
-            key, f'{what} needs DAQP ({why}): pip install "auvctl[solvers]"')])
+            key, f'{what} needs DAQP ({why}), a dependency of auvctl: pip install "daqp>=0.5"')])
     if s.solver.options:
         why = _rejected_daqp_options(tuple(sorted(s.solver.options.items())))
         if why is not None:
