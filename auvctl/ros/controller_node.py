@@ -40,6 +40,7 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Header
 
+from auvctl.controller.base import ControlStep
 from auvctl.controller.lpv import lpv_model, predicted_outputs
 from auvctl.reference import Docking, redirect
 from auvctl.ros import wire
@@ -137,24 +138,52 @@ class ControllerNode(Node):
         t_start = time.perf_counter()
         h = m.header
         ns = wire.ns_of_stamp(h.stamp)
+        x = self._accepted_state(m, ns)
+        if x is None:
+            return
+        placed = self._place_on_grid(h, ns, x)
+        if placed is None:
+            return
+        k, x_prev, notes = placed
+        if self.pending_goal is not None:
+            self._apply_goal(x, k)
+        try:
+            out = self.controller.step(k, k * self.Ts, x, x_prev, self.tau_prev)
+        except (ValueError, ArithmeticError) as exc:
+            self._answer_failed_step(h, ns, x, k, exc)
+            return
+        self._answer_step(h, ns, x, x_prev, k, out, notes, t_start)
+
+    def _accepted_state(self, m: Odometry, ns: int) -> np.ndarray | None:
+        """The odometry's state, or None when the message ends here: unreadable or not
+        after the last stamp (rejected, ERROR), or the last step's odometry again (a
+        retransmission: answered again with the same messages)."""
+        h = m.header
         psi_prev = None if self.x_prev is None else float(self.x_prev[5])
         try:
             x = wire.state_of_odometry(m, self.w.frames, psi_prev)
         except ValueError as exc:
             self.counts["rejected"] += 1
             self._error(h, INPUT_STATUS, f"odometry rejected: {exc}")
-            return
+            return None
         if self.answer is not None and ns == self.answer[0] and np.array_equal(x, self.answer[1]):
             self.counts["repeated"] += 1
             for pub, msg in self.answer[2]:
                 pub.publish(msg)
-            return
+            return None
         if self.last_ns is not None and ns <= self.last_ns:
             self.counts["rejected"] += 1
             self._error(h, INPUT_STATUS,
                         f"odometry rejected: stamp {ns * 1e-9:.9f} s is not after the last "
                         f"one, {self.last_ns * 1e-9:.9f} s")
-            return
+            return None
+        return x
+
+    def _place_on_grid(self, h: Header, ns: int,
+                       x: np.ndarray) -> tuple[int, np.ndarray, list[str]] | None:
+        """Step ``k`` of an accepted stamp, the ``x(k-1)`` to step with and the notes of
+        the step (off the grid, steps missed, back after the watchdog); None when step
+        ``k`` is done already (skipped, WARN)."""
         self.last_ns = ns
         self.last_rx = self.get_clock().now()
         if self.t0_ns is None:
@@ -167,7 +196,7 @@ class ControllerNode(Node):
             self._diag(h, [wire.status(INPUT_STATUS, wire.WARN,
                                        f"odometry at t = {rel:.4f} s skipped: step {k} "
                                        "is done (odometry faster than Ts)")])
-            return
+            return None
         off = rel - k * self.Ts
         if abs(off) > self.grid_tolerance * self.Ts:
             self.counts["off_grid"] += 1
@@ -179,21 +208,23 @@ class ControllerNode(Node):
             reinit = True
         if self.stale:
             notes.append("odometry back after the watchdog; x(k-1) re-initialised")
-        x_prev = x if reinit else self.x_prev
-        if self.pending_goal is not None:
-            self._apply_goal(x, k)
-        try:
-            out = self.controller.step(k, k * self.Ts, x, x_prev, self.tau_prev)
-        except (ValueError, ArithmeticError) as exc:
-            # a numerical failure on this state: the safe wrench, and a fresh start
-            self.stale = True
-            body = Header(stamp=h.stamp, frame_id=self.w.body_frame)
-            wrench = wire.wrench_msg(self.safe_wrench, body, self.w.frames)
-            self.pub_wrench.publish(wrench)
-            self.tau_prev = self.safe_wrench.copy()
-            diag = self._error(h, STEP_STATUS, f"controller failed at step {k}: {exc}")
-            self.answer = (ns, x, [(self.pub_wrench, wrench), (self.pub_diag, diag)])
-            return
+        return k, (x if reinit else self.x_prev), notes
+
+    def _answer_failed_step(self, h: Header, ns: int, x: np.ndarray, k: int,
+                            exc: Exception) -> None:
+        """A numerical failure on this state: the safe wrench, and a fresh start."""
+        self.stale = True
+        body = Header(stamp=h.stamp, frame_id=self.w.body_frame)
+        wrench = wire.wrench_msg(self.safe_wrench, body, self.w.frames)
+        self.pub_wrench.publish(wrench)
+        self.tau_prev = self.safe_wrench.copy()
+        diag = self._error(h, STEP_STATUS, f"controller failed at step {k}: {exc}")
+        self.answer = (ns, x, [(self.pub_wrench, wrench), (self.pub_diag, diag)])
+
+    def _answer_step(self, h: Header, ns: int, x: np.ndarray, x_prev: np.ndarray, k: int,
+                     out: ControlStep, notes: list[str], t_start: float) -> None:
+        """Publish step ``k``'s wrench first (the plant waits for it), then its reference,
+        reachable pose, predicted path and diagnostics; keep them for a retransmission."""
         tau = np.asarray(out.tau, dtype=float)
         body = Header(stamp=h.stamp, frame_id=self.w.body_frame)
         sent = [(self.pub_wrench, wire.wrench_msg(tau, body, self.w.frames))]
