@@ -51,6 +51,16 @@ def test_help_of_each_command_has_examples(command):
     assert f"auvctl {command} " in result.stdout
 
 
+def test_simulate_help_names_every_shipped_scenario():
+    from auvctl.cli.simulate import SHIPPED
+
+    assert sorted(SHIPPED) == shipped_scenarios()
+    result = invoke("simulate", "--help")
+    text = " ".join(result.stdout.replace("│", " ").split())  # rich wraps the help
+    for name in shipped_scenarios():
+        assert name in text
+
+
 def test_top_level_help_lists_the_commands():
     result = invoke("--help")
     assert result.exit_code == 0

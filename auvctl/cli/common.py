@@ -18,7 +18,7 @@ import sys
 import time
 import warnings
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -184,8 +184,9 @@ def print_summary(result: Any, log: Path) -> None:
     out.print(f"log written to [bold]{escape(str(log))}[/]", soft_wrap=True)
 
 
-def check_writable(path: Path) -> None:
-    """Fail now, not after a long run, when the log cannot be written."""
+def check_writable(path: Path, what: str = "the log") -> None:
+    """Fail now, not after a long run, when the file ``path`` (``what``: the log, a
+    report) cannot be written: its folder is made if missing, and must be writable."""
     folder = path.parent
     try:
         folder.mkdir(parents=True, exist_ok=True)
@@ -194,7 +195,7 @@ def check_writable(path: Path) -> None:
     if not os.access(folder, os.W_OK):
         fail(f"{folder}: the output folder is not writable")
     if path.is_dir():
-        fail(f"{path}: is a folder; give a file name for the log")
+        fail(f"{path}: is a folder; give a file name for {what}")
 
 
 def output_path(output: Path | None, name: str, from_log: Path | None) -> Path:
@@ -256,6 +257,92 @@ def report_warnings(caught: list[warnings.WarningMessage]) -> None:
     counts = Counter(f"{w.category.__name__}: {w.message}" for w in caught)
     for msg, n in counts.items():
         warn(msg + (f" ({n} times)" if n > 1 else ""))
+
+
+@contextlib.contextmanager
+def run_progress(name: str, steps: int, Ts: float,
+                 quiet: bool) -> Iterator[tuple[Reporter, list[warnings.WarningMessage]]]:
+    """Around a run: its progress (`Reporter`) and the warnings it raises, caught to be
+    reported once each by `end_run`; Ctrl-C before the loop has started ends the command
+    (exit 130, no log: the loop itself stops at a step and returns a partial run).
+
+    Parameters
+    ----------
+    name : str
+        The scenario's name, on the progress bar.
+    steps : int
+        Control steps of the run.
+    Ts : float
+        Sample time, s.
+    quiet : bool
+        No progress.
+    """
+    try:
+        with warnings.catch_warnings(record=True) as caught, \
+                Reporter(name, steps, Ts, quiet) as report:
+            warnings.simplefilter("always")
+            yield report, caught
+    except KeyboardInterrupt:
+        fail("interrupted before the first step; no log written", EXIT_INTERRUPTED)
+
+
+def end_run(result: Any, path: Path, caught: list[warnings.WarningMessage], *, quiet: bool,
+            substeps: int, after_write: Callable[[Path], None] | None = None) -> None:
+    """End a run of ``auvctl simulate`` or ``auvctl ros sim``: the same warnings, log,
+    summary and exit code for both.
+
+    Reports the caught warnings, writes the log (Ctrl-C while writing leaves no half
+    file: exit 130), calls ``after_write(path)``, then ends the command with exit 130 for
+    a run interrupted at a step (its partial log kept); prints the summary unless
+    ``quiet``; warns of solver fallbacks and a degraded run (also when quiet); exits 1 for
+    a run that stopped early (diverged), and returns for a complete run (exit 0).
+
+    Parameters
+    ----------
+    result : SimulationResult
+        The run, complete or not.
+    path : Path
+        The log to write (`check_writable` was asked before the run).
+    caught : list of warnings.WarningMessage
+        The warnings the run raised (`run_progress`).
+    quiet : bool
+        No summary table and no note on the RK4 sub-steps.
+    substeps : int
+        ``simulation.substeps`` of the scenario, to say when the plant needed more.
+    after_write : callable, optional
+        Called with the path once the log is written (the newest-log link, the lock-step's
+        figures).
+    """
+    from auvctl.log import write_log
+
+    report_warnings(caught)
+    with user_errors():
+        try:
+            write_log(result, path)
+        except KeyboardInterrupt:
+            fail(f"interrupted while writing the log; {path} was not written "
+                 "(an existing file of that name is unchanged)", EXIT_INTERRUPTED)
+        if after_write is not None:
+            after_write(path)
+    if result.stop_reason.startswith("interrupted"):
+        err.print(f"[yellow]{escape(result.stop_reason)}: partial log "
+                  f"({result.n} rows, complete = false) written to {escape(str(path))}[/]")
+        raise typer.Exit(EXIT_INTERRUPTED)
+    if not quiet:
+        _note_substeps(result, substeps)
+        print_summary(result, path)
+    warn_solver_faults(result)
+    if not result.complete:
+        fail(f"the run stopped early: {result.stop_reason}; partial log ({result.n} rows, "
+             f"complete = false) written to {path}", EXIT_FAILED)
+
+
+def _note_substeps(result: Any, configured: int) -> None:
+    used = result.metadata.get("substeps", configured)
+    if used != configured:
+        err.print(f"the plant was integrated with {used} RK4 sub-steps per interval "
+                  f"(simulation.substeps = {configured} is a lower bound; "
+                  "its stiffness needs more)")
 
 
 #: BLAS thread pools the command line sizes to one thread (unless the user set them)

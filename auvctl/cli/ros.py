@@ -12,15 +12,14 @@ from rich.markup import escape
 
 from auvctl.cli.common import (
     EXIT_FAILED,
-    EXIT_INTERRUPTED,
-    Reporter,
     SetOption,
     check_writable,
+    end_run,
     err,
     fail,
     load_scenario_or_log,
     paragraphs,
-    print_summary,
+    run_progress,
     user_errors,
     warn,
 )
@@ -47,7 +46,7 @@ def _ros_args(ctx: typer.Context) -> list[str]:
     args = list(ctx.args)
     if args and "--ros-args" not in args:
         fail(f"unexpected arguments {' '.join(args)!r}; ROS arguments go after "
-                  "--ros-args")
+             "--ros-args")
     return args[args.index("--ros-args"):] if args else []
 
 
@@ -100,8 +99,7 @@ def sim(
     ros_args = _ros_args(ctx)
     with user_errors():
         _require()
-        from auvctl.log import write_log
-        from auvctl.ros.plant_node import annotate_log, run_plant
+        from auvctl.ros.plant_node import run_plant
 
         loaded_for = _loader(scenario, list(set_ or []))
         s = loaded_for(None).scenario
@@ -109,20 +107,25 @@ def sim(
         check_writable(path)
         if not quiet:
             err.print(f"auvctl_plant: [bold]{escape(s.name)}[/], {s.simulation.steps} "
-                           "steps in lock-step; waiting for a controller node")
+                      "steps in lock-step; waiting for a controller node")
         try:
-            with Reporter(s.name, s.simulation.steps, s.simulation.Ts, quiet) as rep:
-                result, stats = run_plant(loaded_for, ros_args, on_step=rep)
-        except ValueError as exc:
+            progress = run_progress(s.name, s.simulation.steps, s.simulation.Ts, quiet)
+            with progress as (report, caught):
+                result, stats = run_plant(loaded_for, ros_args, on_step=report)
+        except ValueError as exc:  # a bad ROS parameter
             fail(str(exc))
-        except KeyboardInterrupt:
-            fail("interrupted before the first step; no log written",
-                      EXIT_INTERRUPTED)
         if result is None:
             fail("no controller node subscribed odometry and published wrench within "
-                      "startup_timeout", EXIT_FAILED)
-        write_log(result, path)
-        annotate_log(path, stats)
+                 "startup_timeout", EXIT_FAILED)
+    end_run(result, path, caught, quiet=quiet, substeps=s.simulation.substeps,
+            after_write=lambda path: _lock_step_done(path, stats))
+
+
+def _lock_step_done(path: Path, stats: Any) -> None:
+    """The lock-step's counts and latency: into the log's attributes, and one line."""
+    from auvctl.ros.plant_node import annotate_log
+
+    annotate_log(path, stats)
     lat = stats.latency()
     err.print(
         f"lock-step: {int(lat['steps'])} wrenches, {len(stats.timeouts)} timed out, "
@@ -133,12 +136,3 @@ def sim(
         f"{1e3 * lat.get('round_trip_p99', float('nan')):.2f} ms; added by the loop median "
         f"{1e3 * lat.get('added_median', float('nan')):.2f} ms, p99 "
         f"{1e3 * lat.get('added_p99', float('nan')):.2f} ms")
-    if result.stop_reason.startswith("interrupted"):
-        err.print(f"[yellow]{escape(result.stop_reason)}: partial log ({result.n} rows, "
-                       f"complete = false) written to {escape(str(path))}[/]")
-        raise typer.Exit(EXIT_INTERRUPTED)
-    if not quiet:
-        print_summary(result, path)
-    if not result.complete:
-        fail(f"the run stopped early: {result.stop_reason}; partial log written to "
-                  f"{path}", EXIT_FAILED)

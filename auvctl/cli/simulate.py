@@ -2,31 +2,25 @@
 
 from __future__ import annotations
 
-import warnings
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.markup import escape
 
 from auvctl.cli.common import (
-    EXIT_FAILED,
-    EXIT_INTERRUPTED,
     FastOption,
-    Reporter,
     SetOption,
     check_writable,
+    end_run,
     err,
-    fail,
     link_latest,
     load_scenario_or_log,
     output_path,
     paragraphs,
-    print_summary,
-    report_warnings,
+    run_progress,
     user_errors,
     warn,
-    warn_solver_faults,
     with_fast,
 )
 
@@ -46,38 +40,43 @@ EPILOG = (
 )
 
 
-def simulate(
-    scenario: Annotated[
-        str | None,
-        typer.Argument(metavar="SCENARIO",
-                       help="Scenario TOML file, or the name of a shipped scenario "
-                            "(case1_spiral, case1_baseline, case1_preview, case2_test1, "
-                            "case2_test2).",
-                       show_default=False),
-    ] = None,
-    set_: SetOption = None,
-    output: Annotated[
-        Path | None,
-        typer.Option("--output", "-o", help="Log file to write (a folder: "
-                     "<folder>/<scenario name>.h5). Default: outputs/<scenario name>.h5, "
-                     "with outputs/run.h5 pointing at the newest.",
-                     show_default=False),
-    ] = None,
-    seed: Annotated[
-        int | None,
-        typer.Option("--seed", help="Seed of the wave disturbance (same as "
-                     "--set simulation.seed=N).", show_default=False),
-    ] = None,
-    from_log: Annotated[
-        Path | None,
-        typer.Option("--from", help="Re-run the scenario stored in this log (further "
-                     "--set apply on top).", show_default=False),
-    ] = None,
-    quiet: Annotated[
-        bool, typer.Option("--quiet", "-q", help="No progress bar and no summary table.")
-    ] = False,
-    fast: FastOption = False,
-) -> None:
+#: the shipped scenarios, named in the help (listed here, not asked of `auvctl.scenario`,
+#: which loads numpy: ``--help`` stays fast; a test checks the list is complete)
+SHIPPED = ("case1_spiral", "case1_baseline", "case1_preview", "case1_sensors", "case2_test1",
+           "case2_test2")
+
+ScenarioArg = Annotated[
+    str | None,
+    typer.Argument(metavar="SCENARIO",
+                   help="Scenario TOML file, or the name of a shipped scenario "
+                        f"({', '.join(SHIPPED)}).",
+                   show_default=False),
+]
+OutputOption = Annotated[
+    Path | None,
+    typer.Option("--output", "-o", help="Log file to write (a folder: "
+                 "<folder>/<scenario name>.h5). Default: outputs/<scenario name>.h5, "
+                 "with outputs/run.h5 pointing at the newest.",
+                 show_default=False),
+]
+SeedOption = Annotated[
+    int | None,
+    typer.Option("--seed", help="Seed of the wave disturbance (same as "
+                 "--set simulation.seed=N).", show_default=False),
+]
+FromOption = Annotated[
+    Path | None,
+    typer.Option("--from", help="Re-run the scenario stored in this log (further "
+                 "--set apply on top).", show_default=False),
+]
+QuietOption = Annotated[
+    bool, typer.Option("--quiet", "-q", help="No progress bar and no summary table.")
+]
+
+
+def simulate(scenario: ScenarioArg = None, set_: SetOption = None, output: OutputOption = None,
+             seed: SeedOption = None, from_log: FromOption = None, quiet: QuietOption = False,
+             fast: FastOption = False) -> None:
     """Simulate one scenario, print a summary and write the HDF5 log."""
     if (scenario is None) == (from_log is None):
         raise typer.BadParameter("give a SCENARIO or --from LOG.h5 (one of them)",
@@ -85,47 +84,29 @@ def simulate(
     overrides = with_fast(set_, fast) + ([f"simulation.seed={seed}"] if seed is not None
                                          else [])
     with user_errors():
-        from auvctl.controller.factory import check_solver
-        from auvctl.log import write_log
         from auvctl.run import run_scenario
 
-        loaded = load_scenario_or_log(scenario, overrides, from_log)
-        check_solver(loaded.scenario, loaded.origin)  # before the run, not on every step
-        for w in loaded.warnings:
-            warn(f"{loaded.source}: {w}")
+        loaded = _load_checked(scenario, overrides, from_log)
         s = loaded.scenario
         path = output_path(output, s.name, from_log)
         check_writable(path)
         if not quiet:
             err.print(f"simulating [bold]{escape(s.name)}[/] ({s.controller.type} "
                       f"controller, {s.simulation.duration:g} s, {s.simulation.steps} steps)")
-        try:
-            with warnings.catch_warnings(record=True) as caught, \
-                    Reporter(s.name, s.simulation.steps, s.simulation.Ts, quiet) as report:
-                warnings.simplefilter("always")
-                result = run_scenario(loaded, on_step=report)
-        except KeyboardInterrupt:
-            fail("interrupted before the first step; no log written", EXIT_INTERRUPTED)
-        report_warnings(caught)
-        try:
-            write_log(result, path)
-        except KeyboardInterrupt:
-            fail(f"interrupted while writing the log; {path} was not written "
-                 "(an existing file of that name is unchanged)", EXIT_INTERRUPTED)
-        if output is None:
-            link_latest(path)
-    if result.stop_reason.startswith("interrupted"):
-        err.print(f"[yellow]{escape(result.stop_reason)}: partial log "
-                  f"({result.n} rows, complete = false) written to {escape(str(path))}[/]")
-        raise typer.Exit(EXIT_INTERRUPTED)
-    if not quiet:
-        used = result.metadata.get("substeps", s.simulation.substeps)
-        if used != s.simulation.substeps:
-            err.print(f"the plant was integrated with {used} RK4 sub-steps per interval "
-                      f"(simulation.substeps = {s.simulation.substeps} is a lower bound; "
-                      "its stiffness needs more)")
-        print_summary(result, path)
-    warn_solver_faults(result)
-    if not result.complete:
-        fail(f"the run stopped early: {result.stop_reason}; partial log ({result.n} rows, "
-             f"complete = false) written to {path}", EXIT_FAILED)
+        progress = run_progress(s.name, s.simulation.steps, s.simulation.Ts, quiet)
+        with progress as (report, caught):
+            result = run_scenario(loaded, on_step=report)
+    end_run(result, path, caught, quiet=quiet, substeps=s.simulation.substeps,
+            after_write=link_latest if output is None else None)
+
+
+def _load_checked(scenario: str | None, overrides: list[str], from_log: Path | None) -> Any:
+    """The scenario (or the log's), its solver checked before the run rather than on every
+    step, and its warnings said."""
+    from auvctl.controller.factory import check_solver
+
+    loaded = load_scenario_or_log(scenario, overrides, from_log)
+    check_solver(loaded.scenario, loaded.origin)
+    for w in loaded.warnings:
+        warn(f"{loaded.source}: {w}")
+    return loaded
