@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import time
 import warnings
 from enum import StrEnum
@@ -20,6 +19,7 @@ from auvctl.cli.common import (
     EXIT_FAILED,
     EXIT_INTERRUPTED,
     SetOption,
+    check_writable,
     err,
     fail,
     out,
@@ -215,52 +215,54 @@ EPILOG = (
 )
 
 
-def bench(
-    scenario: Annotated[
-        str | None,
-        typer.Argument(metavar="SCENARIO", help="Scenario TOML file or shipped name. "
-                       "Default: case1_spiral.", show_default=False),
-    ] = None,
-    solvers: Annotated[
-        str | None,
-        typer.Option("--solvers", help="CVXPY solvers, comma separated "
-                     "(clarabel,osqp,piqp,daqp). Default: the scenario's solver.",
-                     show_default=False),
-    ] = None,
-    formulation: Annotated[
-        BenchFormulation | None,
-        typer.Option("--formulation", help="Formulation of the two QPs. Default: the "
-                     "scenario's.", show_default=False),
-    ] = None,
-    interface: Annotated[
-        BenchInterface | None,
-        typer.Option("--interface", help="How the solver is called: through CVXPY, or "
-                     "direct (DAQP on the condensed QPs only). Default: the scenario's.",
-                     show_default=False),
-    ] = None,
-    steps: Annotated[
-        int | None,
-        typer.Option("--steps", min=2, help="Replay only the first N steps.",
-                     show_default=False),
-    ] = None,
-    repeat: Annotated[
-        int, typer.Option("--repeat", min=1, help="Replays of each solver; the figures "
-                          "are medians over the repeats.")
-    ] = 1,
-    set_: SetOption = None,
-    output: Annotated[
-        Path, typer.Option("--output", "-o", help="JSON report to write.")
-    ] = Path("outputs/bench.json"),
-    simulate_: Annotated[
-        bool, typer.Option("--simulate/--no-simulate", help="Also time a full simulate "
-                           "of the scenario in a subprocess.")
-    ] = True,
-    from_log: Annotated[
-        Path | None,
-        typer.Option("--from-log", help="Replay this log (written by auvctl simulate) "
-                     "instead of a run of SCENARIO.", show_default=False),
-    ] = None,
-) -> None:
+ScenarioArg = Annotated[
+    str | None,
+    typer.Argument(metavar="SCENARIO", help="Scenario TOML file or shipped name. "
+                   "Default: case1_spiral.", show_default=False),
+]
+SolversOption = Annotated[
+    str | None,
+    typer.Option("--solvers", help="CVXPY solvers, comma separated "
+                 "(clarabel,osqp,piqp,daqp). Default: the scenario's solver.",
+                 show_default=False),
+]
+FormulationOption = Annotated[
+    BenchFormulation | None,
+    typer.Option("--formulation", help="Formulation of the two QPs. Default: the "
+                 "scenario's.", show_default=False),
+]
+InterfaceOption = Annotated[
+    BenchInterface | None,
+    typer.Option("--interface", help="How the solver is called: through CVXPY, or "
+                 "direct (DAQP on the condensed QPs only). Default: the scenario's.",
+                 show_default=False),
+]
+StepsOption = Annotated[
+    int | None,
+    typer.Option("--steps", min=2, help="Replay only the first N steps.",
+                 show_default=False),
+]
+RepeatOption = Annotated[
+    int, typer.Option("--repeat", min=1, help="Replays of each solver; the figures "
+                      "are medians over the repeats.")
+]
+OutputOption = Annotated[Path, typer.Option("--output", "-o", help="JSON report to write.")]
+SimulateOption = Annotated[
+    bool, typer.Option("--simulate/--no-simulate", help="Also time a full simulate "
+                       "of the scenario in a subprocess.")
+]
+FromLogOption = Annotated[
+    Path | None,
+    typer.Option("--from-log", help="Replay this log (written by auvctl simulate) "
+                 "instead of a run of SCENARIO.", show_default=False),
+]
+
+
+def bench(scenario: ScenarioArg = None, solvers: SolversOption = None,
+          formulation: FormulationOption = None, interface: InterfaceOption = None,
+          steps: StepsOption = None, repeat: RepeatOption = 1, set_: SetOption = None,
+          output: OutputOption = Path("outputs/bench.json"), simulate_: SimulateOption = True,
+          from_log: FromLogOption = None) -> None:
     """Benchmark the control step by replaying a run through fresh controllers."""
     if scenario is not None and from_log is not None:
         raise typer.BadParameter("give a SCENARIO or --from-log LOG.h5, not both",
@@ -268,32 +270,19 @@ def bench(
     solver_list = split_list(solvers) if solvers is not None else None
     if solver_list is not None and not solver_list:
         raise typer.BadParameter("no solver given", param_hint="--solvers")
-    forms = None
-    if formulation is not None:
-        forms = ["sparse", "condensed"] if formulation == BenchFormulation.both else [
-            formulation.value]
-    interfaces = None
-    if interface is not None:
-        interfaces = ["cvxpy", "direct"] if interface == BenchInterface.both else [
-            interface.value]
-    if output.is_dir():
-        fail(f"{output}: is a folder; give a file name for the JSON report")
     with user_errors():
         from auvctl.bench import run_bench, write_report
 
-        try:
-            output.parent.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            fail(f"{output.parent}: cannot create the output folder ({exc.strerror or exc})")
-        if not os.access(output.parent, os.W_OK):
-            fail(f"{output.parent}: the output folder is not writable")
+        check_writable(output, "the JSON report")
         try:
             with warnings.catch_warnings(record=True) as caught, _BenchProgress() as progress:
                 warnings.simplefilter("always")
                 report = run_bench(scenario, overrides=list(set_ or []), from_log=from_log,
-                                   solvers=solver_list, formulations=forms,
-                                   interfaces=interfaces, steps=steps,
-                                   repeat=repeat, simulate=simulate_, progress=progress)
+                                   solvers=solver_list,
+                                   formulations=_chosen(formulation, ("sparse", "condensed")),
+                                   interfaces=_chosen(interface, ("cvxpy", "direct")),
+                                   steps=steps, repeat=repeat, simulate=simulate_,
+                                   progress=progress)
         except KeyboardInterrupt:
             fail("bench interrupted; no report written", EXIT_INTERRUPTED)
         report_warnings(caught)
@@ -303,3 +292,11 @@ def bench(
     if sim is not None and (sim["exit_code"] != 0 or sim.get("rows") is None):
         fail(f"the simulate subprocess failed (exit code {sim['exit_code']}): "
              f"{sim.get('error') or ''}".strip(), EXIT_FAILED)
+
+
+def _chosen(choice: StrEnum | None, both: tuple[str, str]) -> list[str] | None:
+    """What ``--formulation`` or ``--interface`` asks for: None for the scenario's own,
+    both values for ``both``, else the one given."""
+    if choice is None:
+        return None
+    return list(both) if choice == "both" else [choice.value]
