@@ -171,6 +171,7 @@ class Reporter:
 
 
 def print_summary(result: Any, log: Path) -> None:
+    """The run's summary table (`auvctl.metrics.summary_rows`) and where its log is."""
     from auvctl.metrics import summarize, summary_rows
 
     table = Table(title=f"{result.metadata.get('scenario_name', '')}: summary",
@@ -199,6 +200,8 @@ def check_writable(path: Path, what: str = "the log") -> None:
 
 
 def output_path(output: Path | None, name: str, from_log: Path | None) -> Path:
+    """The log of ``simulate``: ``--output`` (a folder: ``<folder>/<name>.h5``), else
+    ``outputs/<name>.h5``, never the log given to ``--from``."""
     if output is not None and output.is_dir():
         return output / f"{name}.h5"
     if output is not None:
@@ -227,7 +230,10 @@ def link_latest(path: Path) -> None:
         tmp.unlink(missing_ok=True)
 
 
-def load_scenario_or_log(scenario: str | None, overrides: list[str], from_log: Path | None) -> Any:
+def load_scenario_or_log(scenario: str | None, overrides: list[str],
+                         from_log: Path | None) -> Any:
+    """The `LoadedScenario` of a scenario file or shipped name, or the one stored in the
+    log ``from_log`` when given; ``overrides`` (``KEY=VALUE``) apply on top."""
     from auvctl.scenario import load_scenario
 
     if from_log is not None:
@@ -253,6 +259,7 @@ def warn_solver_faults(result: Any) -> None:
 
 
 def report_warnings(caught: list[warnings.WarningMessage]) -> None:
+    """Each caught warning once, on stderr, with how many times it came."""
     # a solver warning may come every step: say each once, with its count
     counts = Counter(f"{w.category.__name__}: {w.message}" for w in caught)
     for msg, n in counts.items():

@@ -118,7 +118,7 @@ def sim(
             fail("no controller node subscribed odometry and published wrench within "
                  "startup_timeout", EXIT_FAILED)
     end_run(result, path, caught, quiet=quiet, substeps=s.simulation.substeps,
-            after_write=lambda path: _lock_step_done(path, stats))
+            after_write=lambda log: _lock_step_done(log, stats))
 
 
 def _lock_step_done(path: Path, stats: Any) -> None:
