@@ -1,6 +1,5 @@
 """Monte Carlo robustness studies: random draws of scenario keys, each draw run once per
-variant, on the machinery of `auvctl.sweep` (one planner interface, one runner, one
-collector).
+variant, planned for and run by the study engine (`auvctl.study`).
 
 `run_montecarlo` draws every ``--vary`` key uniformly in ``[lo, hi]`` (and, optionally, the
 wave seed ``simulation.seed``) for each of ``draws`` draws, from a generator seeded by
@@ -37,21 +36,24 @@ import numpy as np
 
 from auvctl.controller.factory import check_solver
 from auvctl.errors import InputError, Problem
-from auvctl.files import atomic_write
-from auvctl.metrics import label, unit
 from auvctl.scenario import LoadedScenario, Scenario, load_scenario, parse_override
-from auvctl.sweep import (
+from auvctl.study import (
     FAILED,
     MISSING,
     REJECTED,
     SHORT_NAMES,
     ProgressCallback,
+    RunRow,
     RunTask,
-    _is_number,
     finish_plan,
     flatten_metrics,
+    is_number,
+    label_panel,
+    metric_panels,
+    nice_float,
     run_study,
     safe_name,
+    save_png,
     scenario_value,
     value_text,
     worker_source,
@@ -115,15 +117,11 @@ def acceptance_bounds(scenario: Scenario) -> dict[str, float]:
     """
     bounds = {k: DOCKING_BOUND_POSITION for k in DOCKING_METRICS[:3]}
     bounds |= {k: DOCKING_BOUND_ATTITUDE for k in DOCKING_METRICS[3:]}
-    bounds["violation_velocity"] = _nice((VELOCITY_FACTOR - 1.0)
+    bounds["violation_velocity"] = nice_float((VELOCITY_FACTOR - 1.0)
                                          * min(scenario.limits.velocity_max))
     steps = round(scenario.simulation.duration / scenario.simulation.Ts) + 1
     bounds["fallbacks"] = FALLBACK_FRACTION * steps
     return bounds
-
-
-def _nice(x: float) -> float:
-    return float(f"{x:.12g}")  # 0.1 * 0.5 as 0.05, not 0.05000000000000002
 
 
 # ---------------------------------------------------------------------------------------
@@ -213,7 +211,7 @@ def draw_value(varies: Sequence[Vary], index: int, seed: int,
         if v.integer:
             values[v.key] = int(rng.integers(int(v.lo), int(v.hi) + 1))
         else:
-            values[v.key] = min(max(_nice(float(rng.uniform(v.lo, v.hi))), v.lo), v.hi)
+            values[v.key] = min(max(nice_float(float(rng.uniform(v.lo, v.hi))), v.lo), v.hi)
     if seeds_vary:
         values[SEED_KEY] = int(rng.integers(0, SEED_RANGE))
     return values
@@ -237,11 +235,135 @@ def _variant_label(base: Scenario, compare: Sequence[str],
     return ",".join(parts), safe_name("_".join(values))
 
 
+@dataclass(frozen=True)
+class _Variant:
+    """One variant of every draw: the overrides it adds, its label, its log name part."""
+
+    extra: tuple[str, ...]
+    label: str
+    name: str
+
+
+def _check_counts(vary: Sequence[Any], draws: int, seed: int, seeds_vary: bool) -> None:
+    """The study's sizes: at least one draw, a seed of 0 or more, something drawn."""
+    if draws < 1:
+        raise InputError("--draws", [Problem("", f"must be at least 1 (got {draws})")])
+    if seed < 0:
+        raise InputError("--seed", [Problem("", f"must be 0 or more (got {seed})")])
+    if not vary and not seeds_vary:
+        raise InputError("--vary", [Problem("", "give at least one KEY=LO:HI "
+                                                "(or --seeds-vary)")])
+
+
+def _varies(base: LoadedScenario, vary: Sequence[str | tuple[str, float, float]],
+            seeds_vary: bool) -> list[Vary]:
+    """The checked `Vary` of every ``--vary`` item; a key may be drawn once only."""
+    parsed = [parse_vary(v) if isinstance(v, str) else v for v in vary]
+    keys = [k for k, _, _ in parsed]
+    for k in dict.fromkeys(keys):
+        if keys.count(k) > 1 or (seeds_vary and k == SEED_KEY):
+            raise InputError("--vary", [Problem(k, "is drawn twice (--seeds-vary draws "
+                                                   f"{SEED_KEY})")])
+    return [_vary(base, k, lo, hi) for k, lo, hi in parsed]
+
+
+def _variants(scenario: str, base: LoadedScenario, compare: Sequence[str],
+              overrides: Sequence[str]) -> list[_Variant]:
+    """The scenario's own variant, and the ``--compare`` one when given, both checked:
+    a bad solver, or a bad ``--compare``, is one message, not one a draw."""
+    for item in compare:
+        try:
+            parse_override(item)
+        except InputError as exc:
+            raise InputError("--compare", exc.problems) from None
+    for extra in ([[]] + ([list(compare)] if compare else [])):
+        loaded = load_scenario(scenario, [*overrides, *extra])
+        check_solver(loaded.scenario, loaded.origin)
+    if not compare:
+        return [_Variant((), BASE_VARIANT, "")]
+    own = _Variant((), *_variant_label(base.scenario, compare, own=True))
+    other = _Variant(tuple(compare), *_variant_label(base.scenario, compare))
+    if own.name == other.name:  # --compare sets what the scenario has
+        raise InputError("--compare", [Problem(compare[0], "gives the scenario's own "
+                                                           "values; nothing to compare")])
+    return [own, other]
+
+
+def _load_variant(scenario: str, overrides: Sequence[str], variant: _Variant,
+                  drawn: Sequence[str], index: int) -> LoadedScenario | str | list[Problem]:
+    """A variant of raw draw ``index`` loaded and checked; or why its plant is not
+    physical (a result of the draw: it is rejected and replaced); or the problems of a
+    drawn value the scenario rejects (a user error)."""
+    try:
+        loaded = load_scenario(scenario, [*overrides, *variant.extra, *drawn])
+        check_solver(loaded.scenario, loaded.origin)
+    except InputError as exc:
+        if all(p.key.startswith(PLANT_KEY) for p in exc.problems):
+            # a combination of scales that is no physical vehicle (M = M_RB + M_A not
+            # positive definite: the Naminow-D's M_RB alone is not)
+            return "not a physical plant: " + "; ".join(str(p) for p in exc.problems)
+        return [Problem(p.key, f"{p.message} (draw {index}: {', '.join(drawn)})")
+                for p in exc.problems]
+    return loaded
+
+
+@dataclass
+class _DrawPlan:
+    """What `plan_draws` builds draw after draw: the tasks, and what went wrong."""
+
+    scenario: str
+    source: str
+    overrides: tuple[str, ...]
+    base_seed: int
+    runs_dir: Path
+    planned: list[tuple[RunTask, LoadedScenario | None]] = field(default_factory=list)
+    problems: list[Problem] = field(default_factory=list)
+    first_rejected: str = ""
+
+    def add(self, index: int, values: dict[str, Any], variants: Sequence[_Variant]) -> bool:
+        """Plan raw draw ``index`` (``values``) for every variant; whether its plant is
+        physical (a rejected draw is planned too, as rejected runs)."""
+        varied = [(k, v, value_text(v)) for k, v in values.items()]
+        drawn = [f"{k}={t}" for k, _, t in varied]
+        built: list[tuple[_Variant, LoadedScenario | str]] = []
+        for variant in variants:
+            got = _load_variant(self.scenario, self.overrides, variant, drawn, index)
+            if isinstance(got, list):
+                self.problems += got
+            else:
+                built.append((variant, got))
+        # the variants are compared on the same plants: one unphysical variant rejects the
+        # draw for all of them
+        reason = next((got for _, got in built if isinstance(got, str)), "")
+        seed = values.get(SEED_KEY, self.base_seed)
+        for variant, got in built:
+            stem = f"draw{index:03d}" + (f"_{variant.name}" if variant.name else "")
+            log = self.runs_dir / f"{stem}.h5"
+            if reason:
+                why = got if isinstance(got, str) else (
+                    f"another variant of this draw is no physical plant ({reason})")
+                task = RunTask(index=len(self.planned), varied=tuple(varied), seed=seed,
+                               scenario=self.source,
+                               overrides=(*self.overrides, *variant.extra, *drawn), text="",
+                               log=str(log.resolve()), variant=variant.label, draw=index,
+                               rejected=why)
+                self.planned.append((task, None))
+            else:
+                assert not isinstance(got, str)
+                task = RunTask.planned(index=len(self.planned), loaded=got,
+                                       source=self.source, log=log, varied=varied, seed=seed,
+                                       variant=variant.label, draw=index)
+                self.planned.append((task, got))
+        self.first_rejected = self.first_rejected or reason
+        return not reason
+
+
 def plan_draws(
     scenario: str,
     vary: Sequence[str | tuple[str, float, float]],
     draws: int,
     runs_dir: Path,
+    *,
     seed: int = 0,
     seeds_vary: bool = False,
     compare: Sequence[str] = (),
@@ -290,100 +412,29 @@ def plan_draws(
         runs are planned as rejected (`RunTask.rejected`, status ``"rejected"``) and the
         next raw draw of the stream is added in its place.
     """
-    if draws < 1:
-        raise InputError("--draws", [Problem("", f"must be at least 1 (got {draws})")])
-    if seed < 0:
-        raise InputError("--seed", [Problem("", f"must be 0 or more (got {seed})")])
-    if not vary and not seeds_vary:
-        raise InputError("--vary", [Problem("", "give at least one KEY=LO:HI "
-                                                "(or --seeds-vary)")])
+    _check_counts(vary, draws, seed, seeds_vary)
     base = load_scenario(scenario, overrides)
-    parsed = [parse_vary(v) if isinstance(v, str) else v for v in vary]
-    keys = [k for k, _, _ in parsed]
-    for k in dict.fromkeys(keys):
-        if keys.count(k) > 1 or (seeds_vary and k == SEED_KEY):
-            raise InputError("--vary", [Problem(k, "is drawn twice (--seeds-vary draws "
-                                                   f"{SEED_KEY})")])
-    varies = [_vary(base, k, lo, hi) for k, lo, hi in parsed]
-    for item in compare:
-        try:
-            parse_override(item)
-        except InputError as exc:
-            raise InputError("--compare", exc.problems) from None
-    # a bad solver, or a bad --compare, is one message, not one a draw
-    for extra in ([[]] + ([list(compare)] if compare else [])):
-        loaded = load_scenario(scenario, [*overrides, *extra])
-        check_solver(loaded.scenario, loaded.origin)
-    if compare:
-        variants = [([], *_variant_label(base.scenario, compare, own=True)),
-                    (list(compare), *_variant_label(base.scenario, compare))]
-        if variants[0][2] == variants[1][2]:  # --compare sets what the scenario has
-            raise InputError("--compare", [Problem(compare[0], "gives the scenario's own "
-                                                               "values; nothing to compare")])
-    else:
-        variants = [([], BASE_VARIANT, "")]
-    source = worker_source(scenario)
-    base_seed = base.scenario.simulation.seed
-
-    problems: list[Problem] = []
-    planned: list[tuple[RunTask, LoadedScenario | None]] = []
-    physical, i, limit = 0, 0, MAX_RAW_PER_DRAW * draws
-    first_rejected = ""
+    varies = _varies(base, vary, seeds_vary)
+    variants = _variants(scenario, base, compare, overrides)
+    plan = _DrawPlan(scenario=scenario, source=worker_source(scenario),
+                     overrides=tuple(overrides), base_seed=base.scenario.simulation.seed,
+                     runs_dir=runs_dir)
     # raw draws 0, 1, ... until `draws` of them are physical plants: a rejected draw is
     # replaced by the next of the same stream, and every physical draw keeps its index
-    while physical < draws and i < limit:
-        values = draw_value(varies, i, seed, seeds_vary)
-        varied = [(k, v, value_text(v)) for k, v in values.items()]
-        drawn = [f"{k}={t}" for k, _, t in varied]
-        built: list[tuple[list[str], str, str, LoadedScenario | str]] = []
-        for extra, variant, name in variants:
-            try:
-                loaded = load_scenario(scenario, [*overrides, *extra, *drawn])
-                check_solver(loaded.scenario, loaded.origin)
-            except InputError as exc:
-                if all(p.key.startswith(PLANT_KEY) for p in exc.problems):
-                    # a combination of scales that is no physical vehicle (M = M_RB + M_A
-                    # not positive definite: the Naminow-D's M_RB alone is not) is a result
-                    # of the draw, not a user error: the draw is rejected and replaced
-                    why = "; ".join(str(p) for p in exc.problems)
-                    built.append((extra, variant, name, f"not a physical plant: {why}"))
-                    continue
-                problems += [Problem(p.key, f"{p.message} (draw {i}: "
-                                            f"{', '.join(drawn)})") for p in exc.problems]
-                continue
-            built.append((extra, variant, name, loaded))
-        # the variants are compared on the same plants: one unphysical variant rejects the
-        # draw for all of them
-        reason = next((b[3] for b in built if isinstance(b[3], str)), "")
-        for extra, variant, name, loaded in built:
-            stem = f"draw{i:03d}" + (f"_{name}" if name else "")
-            log = runs_dir / f"{stem}.h5"
-            if reason:
-                why = loaded if isinstance(loaded, str) else (
-                    f"another variant of this draw is no physical plant ({reason})")
-                task = RunTask(len(planned), tuple(varied), values.get(SEED_KEY, base_seed),
-                               0, source, (*overrides, *extra, *drawn), "",
-                               str(log.resolve()), variant, i, rejected=why)
-                planned.append((task, None))
-            else:
-                assert not isinstance(loaded, str)
-                task = RunTask.planned(len(planned), loaded, source, log, varied,
-                                       values.get(SEED_KEY, base_seed), variant=variant,
-                                       draw=i)
-                planned.append((task, loaded))
-        if reason:
-            first_rejected = first_rejected or reason
-        else:
+    physical, i = 0, 0
+    while physical < draws and i < MAX_RAW_PER_DRAW * draws:
+        if plan.add(i, draw_value(varies, i, seed, seeds_vary), variants):
             physical += 1
         i += 1
-    if problems:
-        raise InputError(f"{base.source} (Monte Carlo draws)", list(dict.fromkeys(problems)))
+    if plan.problems:
+        raise InputError(f"{base.source} (Monte Carlo draws)",
+                         list(dict.fromkeys(plan.problems)))
     if physical < draws:
         raise InputError(f"{base.source} (Monte Carlo draws)",
                          [Problem("--vary", f"only {physical} of {i} draws give a physical "
                                             f"plant ({draws} asked for); the first "
-                                            f"rejected: {first_rejected}")])
-    return finish_plan(planned)
+                                            f"rejected: {plan.first_rejected}")])
+    return finish_plan(plan.planned)
 
 
 # ---------------------------------------------------------------------------------------
@@ -394,11 +445,11 @@ def plan_draws(
 _NOT_RUN = (FAILED, REJECTED)
 
 
-def succeeded(row: dict[str, Any], bounds: dict[str, float]) -> bool:
+def succeeded(row: RunRow, bounds: dict[str, float]) -> bool:
     """Whether a run completed and docked within every docking bound."""
-    m = row["metrics"]
-    return row["status"] not in _NOT_RUN and bool(m.get("complete")) and all(
-        _is_number(m.get(k)) and m[k] <= bounds[k] for k in DOCKING_METRICS)
+    m = row.metrics
+    return row.status not in _NOT_RUN and bool(m.get("complete")) and all(
+        is_number(m.get(k)) and m[k] <= bounds[k] for k in DOCKING_METRICS)
 
 
 @dataclass
@@ -433,21 +484,22 @@ class VariantStats:
         return self.successes / self.runs if self.runs else math.nan
 
 
-def _values(rows: Sequence[dict[str, Any]], metric: str) -> list[float]:
-    ys = [flatten_metrics(r["metrics"]).get(metric) for r in rows
-          if r["status"] not in _NOT_RUN]
-    return [float(y) for y in ys if _is_number(y)]
+def _values(rows: Sequence[RunRow], metric: str) -> list[float]:
+    ys = [flatten_metrics(r.metrics).get(metric) for r in rows
+          if r.status not in _NOT_RUN]
+    return [float(y) for y in ys if is_number(y)]
 
 
-def variant_stats(rows: Sequence[dict[str, Any]], variants: Sequence[str],
+def variant_stats(rows: Sequence[RunRow], variants: Sequence[str],
                   bounds: dict[str, float],
                   metrics: Sequence[str] = ROBUSTNESS_METRICS) -> list[VariantStats]:
     """Success count, median and worst of each metric, per variant."""
     out = []
     for variant in variants:
-        mine = [r for r in rows if r["variant"] == variant and r["status"] != REJECTED]
-        stats = VariantStats(variant, len(mine), sum(r["status"] == FAILED for r in mine),
-                             sum(succeeded(r, bounds) for r in mine))
+        mine = [r for r in rows if r.variant == variant and r.status != REJECTED]
+        stats = VariantStats(variant=variant, runs=len(mine),
+                             failed=sum(r.status == FAILED for r in mine),
+                             successes=sum(succeeded(r, bounds) for r in mine))
         for m in metrics:
             ys = _values(mine, m)
             stats.median[m] = float(np.median(ys)) if ys else math.nan
@@ -464,7 +516,7 @@ def variant_stats(rows: Sequence[dict[str, Any]], variants: Sequence[str],
 BOUND_GID = "bound:{metric}"
 
 
-def robustness_figure(rows: Sequence[dict[str, Any]], variants: Sequence[str],
+def robustness_figure(rows: Sequence[RunRow], variants: Sequence[str],
                       bounds: dict[str, float], title: str = "",
                       metrics: Sequence[str] = ROBUSTNESS_METRICS) -> Figure | None:
     """One panel per metric: its distribution over the draws for each variant side by side
@@ -476,21 +528,14 @@ def robustness_figure(rows: Sequence[dict[str, Any]], variants: Sequence[str],
     Figure or None
         None when no completed run has a number for any of ``metrics``.
     """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    ok = [r for r in rows if r["status"] not in _NOT_RUN]
+    ok = [r for r in rows if r.status not in _NOT_RUN]
     cols = [m for m in metrics if _values(ok, m)]
     if not cols:
         return None
-    ncols = min(3, len(cols))
-    nrows = math.ceil(len(cols) / ncols)
-    fig = Figure(figsize=(4.4 * ncols, 3.1 * nrows), layout="constrained")
-    FigureCanvasAgg(fig)
-    axes = fig.subplots(nrows, ncols, squeeze=False)
+    fig, axes = metric_panels(len(cols))
     jitter = np.random.default_rng(0)  # the dots' spread only, so the figure is repeatable
     for ax, metric in zip(axes.ravel(), cols, strict=False):
-        data = [_values([r for r in ok if r["variant"] == v], metric) for v in variants]
+        data = [_values([r for r in ok if r.variant == v], metric) for v in variants]
         pos = [i for i, ys in enumerate(data) if ys]
         ax.boxplot([data[i] for i in pos], positions=pos, widths=0.5, whis=(0, 100),
                    showfliers=False, medianprops={"color": "k"})
@@ -505,13 +550,9 @@ def robustness_figure(rows: Sequence[dict[str, Any]], variants: Sequence[str],
             ax.set_yscale("log")  # the variants may differ by decades (offset-free or not)
         ax.set_xticks(range(len(variants)), [_short(v) for v in variants], fontsize=8)
         ax.set_xlim(-0.6, len(variants) - 0.4)
-        u = unit(metric)
-        ax.set_title(label(metric).strip(), fontsize=9)
-        ax.set_ylabel(f"{metric} ({u})" if u else metric, fontsize=8)
+        label_panel(ax, metric)
         ax.grid(True, axis="y", alpha=0.3)
-    for ax in axes.ravel()[len(cols):]:
-        ax.set_visible(False)
-    n_failed = sum(r["status"] == FAILED for r in rows)
+    n_failed = sum(r.status == FAILED for r in rows)
     text = ((title + "; " if title else "") + "distribution over draws, dashed: acceptance "
             "bound" + (f"; {n_failed} failed run(s) left out" if n_failed else ""))
     # wrapped to the figure's width: a centred line wider than the figure (many drawn
@@ -537,16 +578,12 @@ def _short(variant: str) -> str:
                     else p for p in variant.split(","))
 
 
-def write_robustness_plot(rows: Sequence[dict[str, Any]], variants: Sequence[str],
+def write_robustness_plot(rows: Sequence[RunRow], variants: Sequence[str],
                           bounds: dict[str, float], path: Path,
                           title: str = "") -> Path | None:
     """`robustness_figure` saved as a PNG; None when there is nothing to plot."""
     fig = robustness_figure(rows, variants, bounds, title)
-    if fig is None:
-        return None
-    with atomic_write(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=120)
-    return path
+    return None if fig is None else save_png(fig, path)
 
 
 # ---------------------------------------------------------------------------------------
@@ -563,9 +600,9 @@ class MonteCarloResult:
         The drawn keys (`SEED_KEY` last with ``seeds_vary``).
     variants : list of str
         Variant labels, the scenario's first.
-    rows : list of dict
-        One per run in (draw, variant) order (`auvctl.sweep.RunTask.row`: ``values``
-        holds the drawn values, ``variant`` the label).
+    rows : list of RunRow
+        One per run in (draw, variant) order (`auvctl.study.RunRow`: ``values`` holds
+        the drawn values, ``variant`` the label).
     bounds : dict
         `acceptance_bounds` of the scenario.
     stats : list of VariantStats
@@ -584,7 +621,7 @@ class MonteCarloResult:
 
     keys: list[str]
     variants: list[str]
-    rows: list[dict[str, Any]]
+    rows: list[RunRow]
     bounds: dict[str, float]
     stats: list[VariantStats]
     csv_path: Path
@@ -597,11 +634,12 @@ class MonteCarloResult:
     @property
     def draws(self) -> int:
         """Number of draws run (physical plants; the rejected ones not counted)."""
-        return len({r["draw"] for r in self.rows if r["status"] != REJECTED})
+        return len({r.draw for r in self.rows if r.status != REJECTED})
 
 
 def run_montecarlo(
     scenario: str = "case1_spiral",
+    *,
     vary: Sequence[str | tuple[str, float, float]] = (),
     draws: int = 10,
     seed: int = 0,
@@ -643,29 +681,31 @@ def run_montecarlo(
     plan: dict[str, Any] = {}
 
     def planner(runs_dir: Path) -> tuple[list[RunTask], list[str]]:
-        tasks, notes = plan_draws(scenario, vary, draws, runs_dir, seed, seeds_vary,
-                                  compare, overrides)
+        tasks, notes = plan_draws(scenario, vary, draws, runs_dir, seed=seed,
+                                  seeds_vary=seeds_vary, compare=compare,
+                                  overrides=overrides)
         plan["base"] = load_scenario(scenario, overrides).scenario
         plan["variants"] = list(dict.fromkeys(t.variant for t in tasks))
         plan["keys"] = [k for k, _, _ in tasks[0].varied]
         return tasks, notes
 
-    runs = run_study(planner, out, workers, scheduler, progress)
+    runs = run_study(planner, out, workers=workers, scheduler=scheduler, progress=progress)
     keys, variants = plan["keys"], plan["variants"]
     bounds = acceptance_bounds(plan["base"])
     csv_path = write_csv(runs.rows, out / "summary.csv",
                          ("draw", "variant", "seed", *keys, "status", "reason", "log"))
     title = f"{plan['base'].name}: {draws} draw(s) of {', '.join(keys)}"
-    n_rejected = len({r["draw"] for r in runs.rows if r["status"] == REJECTED})
+    n_rejected = len({r.draw for r in runs.rows if r.status == REJECTED})
     if n_rejected:
         title += f" ({n_rejected} unphysical draw(s) redrawn)"
     plot_path = write_robustness_plot(runs.rows, variants, bounds, out / "robustness.png",
                                       title)
-    rejected = list({r["draw"]: (r["draw"], r["reason"]) for r in runs.rows
-                     if r["status"] == REJECTED}.values())
-    return MonteCarloResult(keys, variants, runs.rows, bounds,
-                            variant_stats(runs.rows, variants, bounds), csv_path, plot_path,
-                            runs.failed, runs.skipped, runs.warnings, rejected)
+    rejected = list({r.draw: (r.draw, r.reason) for r in runs.rows
+                     if r.status == REJECTED}.values())
+    return MonteCarloResult(keys=keys, variants=variants, rows=runs.rows, bounds=bounds,
+                            stats=variant_stats(runs.rows, variants, bounds),
+                            csv_path=csv_path, plot_path=plot_path, failed=runs.failed,
+                            skipped=runs.skipped, warnings=runs.warnings, rejected=rejected)
 
 
 def default_outdir(scenario: str) -> Path:

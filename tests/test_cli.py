@@ -333,19 +333,19 @@ def test_sweep_two_values_prints_the_table_and_writes_csv(tmp_path):
 
 
 def test_sweep_with_a_failed_run_lists_it_and_exits_1(tmp_path, monkeypatch):
-    import auvctl.sweep
+    import auvctl.study
 
-    real = auvctl.sweep.execute_task
+    real = auvctl.study.execute_task
 
     def fail_large_R(task):  # a run that fails on purpose, in the parent process
         if task.value_text == "0.5":
-            return task.row(auvctl.sweep.FAILED, "RuntimeError: on purpose")
+            return task.row(auvctl.study.FAILED, "RuntimeError: on purpose")
         return real(task)
 
     def local(tasks, workers):
         yield from (fail_large_R(t) for t in tasks)
 
-    monkeypatch.setattr(auvctl.sweep, "_run_local", local)
+    monkeypatch.setattr(auvctl.study, "_run_local", local)
     out = tmp_path / "sweep"
     result = invoke("sweep", "case2_test1", "--param", "R", "--values", "0.05,0.5",
                     "--set", "simulation.duration=0.5", "-o", out)
@@ -355,13 +355,13 @@ def test_sweep_with_a_failed_run_lists_it_and_exits_1(tmp_path, monkeypatch):
 
 
 def test_sweep_interrupted_exits_130_and_says_how_to_resume(tmp_path, monkeypatch):
-    import auvctl.sweep
+    import auvctl.study
 
     def interrupted(tasks, workers):
         raise KeyboardInterrupt
         yield
 
-    monkeypatch.setattr(auvctl.sweep, "_run_local", interrupted)
+    monkeypatch.setattr(auvctl.study, "_run_local", interrupted)
     result = invoke("sweep", "case2_test1", "--param", "R", "--values", "0.05",
                     "--set", "simulation.duration=0.5", "-o", tmp_path / "sw")
     assert result.exit_code == 130

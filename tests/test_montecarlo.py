@@ -7,6 +7,7 @@ Every run is tiny (2 s of simulated time, 20 control steps) so the whole file st
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 import shutil
 import tomllib
@@ -34,7 +35,7 @@ from auvctl.montecarlo import (
     succeeded,
 )
 from auvctl.scenario import load_scenario
-from auvctl.sweep import FAILED, REUSED
+from auvctl.study import FAILED, REUSED, RunRow
 
 SCENARIO = "case2_test1"
 SHORT = ["simulation.duration=2"]
@@ -115,12 +116,15 @@ def test_acceptance_bounds_of_case_1_by_hand():
 def test_success_needs_a_complete_run_docked_within_every_bound():
     bounds = acceptance_bounds(load_scenario("case1_spiral").scenario)
     metrics = {"complete": True, **{k: 0.5 * bounds[k] for k in DOCKING_METRICS}}
-    row = {"status": "done", "metrics": metrics}
+    row = RunRow(status="done", metrics=metrics)
     assert succeeded(row, bounds)
-    assert not succeeded(row | {"status": FAILED}, bounds)
-    assert not succeeded(row | {"metrics": metrics | {"complete": False}}, bounds)
-    assert not succeeded(row | {"metrics": metrics | {"docking_error_psi": 0.0051}}, bounds)
-    assert not succeeded(row | {"metrics": metrics | {"docking_error_y": math.nan}}, bounds)
+    assert not succeeded(dataclasses.replace(row, status=FAILED), bounds)
+    assert not succeeded(dataclasses.replace(row, metrics=metrics | {"complete": False}),
+                         bounds)
+    assert not succeeded(dataclasses.replace(row, metrics=metrics
+                                             | {"docking_error_psi": 0.0051}), bounds)
+    assert not succeeded(dataclasses.replace(row, metrics=metrics
+                                             | {"docking_error_y": math.nan}), bounds)
 
 
 # ---------------------------------------------------------------------------------------
@@ -218,15 +222,15 @@ def test_rerun_reuses_every_finished_run_without_running_it(local, tmp_path):
     mtimes = {p.name: p.stat().st_mtime_ns for p in (copy / "runs").glob("*.h5")}
     again = _study(copy)
     assert again.skipped == len(again.rows) == DRAWS * 2
-    assert {r["status"] for r in again.rows} == {REUSED}
+    assert {r.status for r in again.rows} == {REUSED}
     assert {p.name: p.stat().st_mtime_ns for p in (copy / "runs").glob("*.h5")} == mtimes
     for r, first in zip(again.rows, res.rows, strict=True):
-        assert r["log"] != first["log"] and r["values"] == first["values"]
-        assert same_metrics(r["metrics"], first["metrics"])
+        assert r.log != first.log and r.values == first.values
+        assert same_metrics(r.metrics, first.metrics)
     # one more draw: the first three are reused, only the new one (both variants) runs
     more = _study(copy, draws=DRAWS + 1)
     assert more.skipped == DRAWS * 2
-    assert [r["status"] for r in more.rows[-2:]] == ["done", "done"]
+    assert [r.status for r in more.rows[-2:]] == ["done", "done"]
 
 
 def test_a_diverging_variant_is_reported_and_the_other_runs_finish(tmp_path):
@@ -234,11 +238,11 @@ def test_a_diverging_variant_is_reported_and_the_other_runs_finish(tmp_path):
     # unstable at that step and the pitch diverges on the first interval (as in test_sweep)
     res = _study(tmp_path, draws=2, seeds_vary=False,
                  compare=["simulation.Ts=5.0", "simulation.substeps=1"])
-    by_variant = {v: [r for r in res.rows if r["variant"] == v] for v in res.variants}
+    by_variant = {v: [r for r in res.rows if r.variant == v] for v in res.variants}
     ok, bad = by_variant.values()
-    assert [r["status"] for r in ok] == ["done", "done"]
-    assert all(read_log(r["log"]).complete for r in ok)
-    assert all(r["status"] == FAILED and "theta" in r["reason"] for r in bad)
+    assert [r.status for r in ok] == ["done", "done"]
+    assert all(read_log(r.log).complete for r in ok)
+    assert all(r.status == FAILED and "theta" in r.reason for r in bad)
     assert sorted(name for name, _ in res.failed) == ["draw000_5.0_1", "draw001_5.0_1"]
     assert [s.failed for s in res.stats] == [0, 2] and res.stats[1].successes == 0
     assert all(math.isnan(v) for v in res.stats[1].median.values())
@@ -267,11 +271,11 @@ def test_dask_cluster_gives_the_same_metrics_as_local_processes(local, dask_clus
     assert on_dask.failed == [] and on_dask.skipped == 0
     assert len(list((tmp_path / "dask" / "runs").glob("*.h5"))) == DRAWS * 2
     for r, ref in zip(on_dask.rows, res.rows, strict=True):
-        assert r["status"] == "done" and r["values"] == ref["values"]
-        assert same_metrics(physics(r["metrics"]), physics(ref["metrics"]))
-        np.testing.assert_array_equal(read_log(r["log"]).eta, read_log(ref["log"]).eta)
+        assert r.status == "done" and r.values == ref.values
+        assert same_metrics(physics(r.metrics), physics(ref.metrics))
+        np.testing.assert_array_equal(read_log(r.log).eta, read_log(ref.log).eta)
     # the draws differ from each other, so the check above is not vacuous
-    assert len({r["metrics"]["rms_error"] for r in res.rows}) == DRAWS * 2
+    assert len({r.metrics["rms_error"] for r in res.rows}) == DRAWS * 2
 
 
 # ---------------------------------------------------------------------------------------
@@ -345,13 +349,13 @@ def test_help_has_examples_and_the_top_level_help_lists_montecarlo():
 
 
 def test_interrupted_exits_130_and_says_how_to_resume(tmp_path, monkeypatch):
-    import auvctl.sweep
+    import auvctl.study
 
     def interrupted(tasks, workers):
         raise KeyboardInterrupt
         yield
 
-    monkeypatch.setattr(auvctl.sweep, "_run_local", interrupted)
+    monkeypatch.setattr(auvctl.study, "_run_local", interrupted)
     result = invoke("montecarlo", SCENARIO, "--draws", "2", "--vary", VARY[0], "--set",
                     "simulation.duration=0.5", "-o", tmp_path / "mc")
     assert result.exit_code == 130
@@ -417,19 +421,19 @@ def test_a_range_of_almost_no_physical_plant_is_one_message():
 
 def test_a_rejected_draw_is_reported_and_left_out_of_the_success_rate(tmp_path):
     from auvctl.montecarlo import run_montecarlo
-    from auvctl.sweep import REJECTED
+    from auvctl.study import REJECTED
 
     res = run_montecarlo("case2_test1", vary=["plant.scale.added_mass=0.5:1.0"], draws=3,
                          seed=1, overrides=["simulation.duration=1"], workers=2,
                          outdir=tmp_path / "mc")
-    rejected = [r for r in res.rows if r["status"] == REJECTED]
+    rejected = [r for r in res.rows if r.status == REJECTED]
     assert rejected and res.draws == 3 and res.stats[0].runs == 3
-    assert [d for d, _ in res.rejected] == [r["draw"] for r in rejected]
+    assert [d for d, _ in res.rejected] == [r.draw for r in rejected]
     for r in res.rows:
-        if r["status"] == REJECTED:
-            assert "not a physical plant" in r["reason"] and not Path(r["log"]).exists()
+        if r.status == REJECTED:
+            assert "not a physical plant" in r.reason and not Path(r.log).exists()
         else:
-            assert r["status"] != FAILED, r["reason"]
+            assert r.status != FAILED, r.reason
     assert not res.failed
     with open(res.csv_path, newline="") as fh:
         lines = list(csv.DictReader(fh))

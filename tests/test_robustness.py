@@ -969,19 +969,20 @@ def test_condensed_copes_with_a_diverging_state_as_the_sparse_form_does():
 
 
 def test_a_sweep_reruns_a_damaged_or_partial_log_instead_of_reusing_it(tmp_path, monkeypatch):
+    import auvctl.study
     import auvctl.sweep
     from auvctl.log import read_log, write_log
 
     def in_process(tasks, workers):  # the reuse logic is under test, not the processes
-        yield from (auvctl.sweep.execute_task(t) for t in tasks)
+        yield from (auvctl.study.execute_task(t) for t in tasks)
 
-    monkeypatch.setattr(auvctl.sweep, "_run_local", in_process)
+    monkeypatch.setattr(auvctl.study, "_run_local", in_process)
     args = dict(scenario="case2_test1", param="R", values=["0.05", "0.5"], seeds=1,
                 overrides=["simulation.duration=0.3", "controller.N=6", "controller.Nu=3"],
                 outdir=tmp_path)
     first = auvctl.sweep.run_sweep(**args)
-    assert [r["status"] for r in first.rows] == ["done", "done"]
-    truncated, partial = (Path(r["log"]) for r in first.rows)
+    assert [r.status for r in first.rows] == ["done", "done"]
+    truncated, partial = (Path(r.log) for r in first.rows)
     truncated.write_bytes(truncated.read_bytes()[:2000])  # a copy that was cut off
     cut = read_log(partial)
     cut.truncate(2)
@@ -990,7 +991,7 @@ def test_a_sweep_reruns_a_damaged_or_partial_log_instead_of_reusing_it(tmp_path,
 
     again = auvctl.sweep.run_sweep(**args)
     assert again.skipped == 0
-    assert [r["status"] for r in again.rows] == ["done", "done"]
+    assert [r.status for r in again.rows] == ["done", "done"]
     for log in (truncated, partial):
         back = read_log(log)
         assert back.complete and back.n == 4

@@ -23,17 +23,15 @@ import pytest
 from pydantic import BaseModel
 from study_helpers import physics, same_metrics
 
-import auvctl.sweep as sweep_module
+import auvctl.study as study_module
 from auvctl.errors import InputError
 from auvctl.log import read_log
 from auvctl.metrics import summarize
 from auvctl.run import run_scenario
 from auvctl.scenario import Scenario, load_scenario
+from auvctl.study import FAILED, REUSED, SHORT_NAMES, RunRow
 from auvctl.sweep import (
     CSV_FIELDS,
-    FAILED,
-    REUSED,
-    SHORT_NAMES,
     default_grid,
     plan_sweep,
     resolve_param,
@@ -60,8 +58,8 @@ def _has_key(model: type[BaseModel], parts: list[str]) -> bool:
     return len(parts) == 1 or any(_has_key(m, parts[1:]) for m in _models(field.annotation))
 
 
-def _by_run(rows: list[dict]) -> dict[tuple[str, int], dict]:
-    return {(r["value_text"], r["seed"]): r for r in rows}
+def _by_run(rows: list[RunRow]) -> dict[tuple[str, int], RunRow]:
+    return {(r.value_text, r.seed): r for r in rows}
 
 
 @pytest.fixture(scope="module")
@@ -70,7 +68,7 @@ def local(tmp_path_factory):
     out = tmp_path_factory.mktemp("sweep-local")
     calls: list[tuple[int, int, str]] = []
     res = run_sweep(SCENARIO, "R", VALUES, seeds=SEEDS, workers=2, overrides=SHORT,
-                    outdir=out, progress=lambda d, t, row: calls.append((d, t, row["status"])))
+                    outdir=out, progress=lambda d, t, row: calls.append((d, t, row.status)))
     return res, out, calls
 
 
@@ -84,14 +82,14 @@ def test_local_sweep_writes_one_log_per_value_and_seed(local):
     base_seed = load_scenario(SCENARIO).scenario.simulation.seed
     seen = set()
     for row in res.rows:
-        run = read_log(row["log"])
+        run = read_log(row.log)
         stored = tomllib.loads(run.metadata["scenario"])
         assert run.complete
-        assert stored["controller"]["R"] == float(row["value_text"])
-        assert stored["simulation"]["seed"] == base_seed + row["seed_index"] == row["seed"]
+        assert stored["controller"]["R"] == float(row.value_text)
+        assert stored["simulation"]["seed"] == base_seed + row.seed_index == row.seed
         assert stored["simulation"]["duration"] == 2.0
         assert run.n == 21  # 2 s at Ts = 0.1: t_k for k = 0..20
-        seen.add((row["value_text"], row["seed"]))
+        seen.add((row.value_text, row.seed))
     assert seen == {(v, base_seed + i) for v in VALUES for i in range(SEEDS)}
     # progress after every run, counting up to the total
     assert [c[:2] for c in calls] == [(i, 4) for i in range(1, 5)]
@@ -106,10 +104,10 @@ def test_sweep_run_equals_the_same_run_made_directly(local):
     row = _by_run(res.rows)[("0.5", 1)]
     direct = run_scenario(load_scenario(SCENARIO, [*SHORT, "controller.R=0.5",
                                                    "simulation.seed=1"]))
-    logged = read_log(row["log"])
+    logged = read_log(row.log)
     np.testing.assert_array_equal(logged.eta, direct.eta)
     np.testing.assert_array_equal(logged.tau, direct.tau)
-    assert same_metrics(physics(row["metrics"]), physics(summarize(direct)))
+    assert same_metrics(physics(row.metrics), physics(summarize(direct)))
 
 
 def test_csv_has_one_row_per_run_with_metrics_of_its_log(local):
@@ -148,12 +146,12 @@ def test_rerun_reuses_every_finished_run_without_running_it(local, tmp_path):
     again = run_sweep(SCENARIO, "R", VALUES, seeds=SEEDS, workers=2, overrides=SHORT,
                       outdir=copy)
     assert again.skipped == again.total == 4
-    assert {r["status"] for r in again.rows} == {REUSED}
+    assert {r.status for r in again.rows} == {REUSED}
     # no log was rewritten: no run executed
     assert {p.name: p.stat().st_mtime_ns for p in (copy / "runs").glob("*.h5")} == mtimes
     first = _by_run(res.rows)
     for r in again.rows:
-        assert same_metrics(r["metrics"], first[(r["value_text"], r["seed"])]["metrics"])
+        assert same_metrics(r.metrics, first[(r.value_text, r.seed)].metrics)
 
 
 def test_resume_runs_only_what_is_missing_or_different(local, tmp_path):
@@ -165,13 +163,13 @@ def test_resume_runs_only_what_is_missing_or_different(local, tmp_path):
     res = run_sweep(SCENARIO, "R", VALUES, seeds=SEEDS, workers=1, overrides=SHORT,
                     outdir=copy)
     assert res.skipped == 3
-    assert [r["status"] for r in res.rows if r["log"] == str(missing)] == ["done"]
+    assert [r.status for r in res.rows if r.log == str(missing)] == ["done"]
     assert read_log(missing).complete
     # a different scenario (another duration) under the same log names is not reused
     other = run_sweep(SCENARIO, "R", ["0.05"], seeds=1, workers=1,
                       overrides=["simulation.duration=1"], outdir=copy)
-    assert other.skipped == 0 and other.rows[0]["status"] == "done"
-    assert read_log(other.rows[0]["log"]).n == 11
+    assert other.skipped == 0 and other.rows[0].status == "done"
+    assert read_log(other.rows[0].log).n == 11
 
 
 @pytest.fixture(scope="module")
@@ -192,19 +190,19 @@ def test_dask_cluster_gives_the_same_metrics_as_local_processes(local, dask_clus
     assert len(list((tmp_path / "dask" / "runs").glob("*.h5"))) == 4
     first = _by_run(res.rows)
     for r in on_dask.rows:
-        assert r["status"] == "done"
-        ref = first[(r["value_text"], r["seed"])]
+        assert r.status == "done"
+        ref = first[(r.value_text, r.seed)]
         # same seed, same scenario: bit-identical physics on another executor
-        assert same_metrics(physics(r["metrics"]), physics(ref["metrics"]))
-        np.testing.assert_array_equal(read_log(r["log"]).eta, read_log(ref["log"]).eta)
+        assert same_metrics(physics(r.metrics), physics(ref.metrics))
+        np.testing.assert_array_equal(read_log(r.log).eta, read_log(ref.log).eta)
     # the two seeds differ (the waves are random), so the check above is not vacuous
-    a, b = first[("0.05", 0)]["metrics"], first[("0.05", 1)]["metrics"]
+    a, b = first[("0.05", 0)].metrics, first[("0.05", 1)].metrics
     assert a["rms_error"] != b["rms_error"]
 
 
 def test_unreachable_scheduler_is_a_user_error(tmp_path, monkeypatch):
     pytest.importorskip("dask.distributed")
-    monkeypatch.setattr(sweep_module, "DASK_CONNECT_TIMEOUT", "1s")  # give up sooner
+    monkeypatch.setattr(study_module, "DASK_CONNECT_TIMEOUT", "1s")  # give up sooner
     # a port nobody listens on: bind one, then close it
     import socket
 
@@ -227,13 +225,13 @@ def test_failed_runs_are_reported_and_the_others_complete(tmp_path):
     overrides = [*SHORT, "simulation.substeps=1"]
     res = run_sweep(SCENARIO, "Ts", ["0.1", "5.0", "0.2"], workers=2, overrides=overrides,
                     outdir=out)
-    status = {r["value_text"]: r for r in res.rows}
-    assert status["0.1"]["status"] == "done" and read_log(status["0.1"]["log"]).complete
-    assert status["5.0"]["status"] == FAILED and "theta" in status["5.0"]["reason"]
-    assert status["0.2"]["status"] == FAILED and "cannot write" in status["0.2"]["reason"]
+    status = {r.value_text: r for r in res.rows}
+    assert status["0.1"].status == "done" and read_log(status["0.1"].log).complete
+    assert status["5.0"].status == FAILED and "theta" in status["5.0"].reason
+    assert status["0.2"].status == FAILED and "cannot write" in status["0.2"].reason
     assert sorted(name for name, _ in res.failed) == ["Ts=0.2_seed0", "Ts=5.0_seed0"]
     # the diverged run keeps its partial log, marked incomplete
-    partial = read_log(status["5.0"]["log"])
+    partial = read_log(status["5.0"].log)
     assert not partial.complete and "pi/2" in partial.stop_reason
     with open(res.csv_path, newline="") as fh:
         assert [line["status"] for line in csv.DictReader(fh)] == ["done", FAILED, FAILED]
@@ -289,7 +287,8 @@ def test_default_grids_around_the_scenario_value(tmp_path):
     # N = 20: a small integer grid around it
     assert default_grid(s, "controller.N") == ["10", "15", "20", "30", "40"]
     # theta_max = 1 rad: 2 and 4 rad are not below pi/2 and are left out of the runs
-    tasks, _ = plan_sweep(SCENARIO, "limits.theta_max", None, 1, SHORT, tmp_path)
+    tasks, _ = plan_sweep(SCENARIO, "limits.theta_max", values=None, seeds=1, overrides=SHORT,
+                          runs_dir=tmp_path)
     assert [t.value for t in tasks] == [0.25, 0.5, 1.0]
     assert all(t.value < math.pi / 2 for t in tasks)
 
