@@ -6,13 +6,16 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
 from auvctl.cli.common import EXIT_FAILED, EXIT_INTERRUPTED, err, fail
+
+if TYPE_CHECKING:  # the study engine loads with the command, not with the CLI
+    from auvctl.study import RunRow
 
 #: the study commands' parallelism (sweep, montecarlo)
 WorkersOption = Annotated[
@@ -65,14 +68,14 @@ def study_progress(name: str) -> tuple[Progress, Any]:
         console=err, disable=not err.is_terminal,
     )
 
-    def on_run(done: int, total: int, row: dict) -> None:
+    def on_run(done: int, total: int, row: RunRow) -> None:
         if progress.disable:
-            err.print(f"  {done}/{total} {escape(Path(row['log']).stem)}: {row['status']}")
+            err.print(f"  {done}/{total} {escape(row.stem)}: {row.status}")
             return
         if not progress.tasks:
             progress.add_task(name, total=total, last="")
         progress.update(progress.tasks[0].id, completed=done,
-                        last=escape(f"{Path(row['log']).stem}: {row['status']}"))
+                        last=escape(f"{row.stem}: {row.status}"))
 
     return progress, on_run
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich import box
@@ -22,6 +22,9 @@ from auvctl.cli.common import (
     with_fast,
 )
 from auvctl.cli.studies import SchedulerOption, WorkersOption, fail_on_failed_runs, fmt, run_study
+
+if TYPE_CHECKING:  # the sweep loads with the command, not with the CLI
+    from auvctl.sweep import SweepResult
 
 #: metrics shown in the sweep table (all of them are in the CSV), with short headers
 SWEEP_COLUMNS = (
@@ -104,7 +107,7 @@ def sweep(
     fail_on_failed_runs(res)
 
 
-def _print_sweep(res: Any) -> None:
+def _print_sweep(res: SweepResult) -> None:
     table = Table(title=f"sweep of {res.param}", title_justify="left", box=box.SIMPLE_HEAD,
                   caption=SWEEP_CAPTION, caption_justify="left", padding=(0, 1))
     table.add_column(res.param.rsplit(".", 1)[-1], justify="right", min_width=6)
@@ -114,9 +117,9 @@ def _print_sweep(res: Any) -> None:
         table.add_column(head, justify="right", max_width=8)
     style = {"done": "green", "reused": "cyan", "failed": "red"}
     for row in res.rows:
-        m = row.get("metrics") or {}
-        status = row["status"]
-        table.add_row(escape(str(row["value_text"])), str(row["seed"]),
+        m = row.metrics
+        status = row.status
+        table.add_row(escape(str(row.value_text)), str(row.seed),
                       f"[{style.get(status, 'white')}]{status}[/]",
                       *(fmt(m.get(k)) for k, _ in SWEEP_COLUMNS))
     # piped output need not fit the 80 columns rich assumes without a terminal
