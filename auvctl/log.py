@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import datetime as _dt
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -189,9 +190,9 @@ def _attach_dimensions(f: h5py.File) -> None:
             ds.dims[axis].label = dim
 
 
-def _write(f: h5py.File, res: SimulationResult) -> None:
-    meta = res.metadata
-    n = res.n
+def _write_series(f: h5py.File, res: SimulationResult) -> None:
+    """``/time`` (the time scale) and the (n, 6) series, the optional ones when the run
+    has them, ``/input/tau_clipped`` and ``/state/degraded``."""
     time = f.create_dataset("time", data=np.asarray(res.time, dtype=float))
     _describe(time, "s", "time t_k = k Ts")
     time.make_scale("time")
@@ -205,7 +206,7 @@ def _write(f: h5py.File, res: SimulationResult) -> None:
             _describe(ds, units, long_name, columns)
 
     # schema 2: what the clip of a solver-tolerance overshoot of tau_max added
-    clipped = res.tau_clipped if res.tau_clipped is not None else np.zeros((n, 6))
+    clipped = res.tau_clipped if res.tau_clipped is not None else np.zeros((res.n, 6))
     ds = f.create_dataset("input/tau_clipped", data=np.asarray(clipped, dtype=float))
     _describe(ds, TAU_UNITS, "added to tau(k) by the clip to |tau| <= tau_max (at most "
               "1e-6 tau_max): tau - tau_clipped is the planned input", TAU_COLUMNS)
@@ -213,6 +214,10 @@ def _write(f: h5py.File, res: SimulationResult) -> None:
     ds = f.create_dataset("state/degraded", data=np.asarray(res.degraded, dtype=bool))
     _describe(ds, "1", "no plan left: the previous input was held")
 
+
+def _write_solver(f: h5py.File, res: SimulationResult) -> None:
+    """``/solver/<qp>/...`` per QP and ``/solver/step_time``."""
+    n = res.n
     solver = f.require_group("solver")
     for qp, fields in res.solver.items():
         g = solver.create_group(qp)
@@ -230,6 +235,10 @@ def _write(f: h5py.File, res: SimulationResult) -> None:
     ds = solver.create_dataset("step_time", data=np.asarray(res.step_time, dtype=float))
     _describe(ds, "s", "controller wall time per step")
 
+
+def _write_prediction(f: h5py.File, res: SimulationResult) -> None:
+    """``/prediction/dnu``, the (n, N, 6) predicted increments, compressed."""
+    n = res.n
     dnu = np.asarray(res.dnu, dtype=np.float32)
     horizon = dnu.shape[1] if dnu.ndim == 3 else 0
     # chunks of a few hundred steps; gzip rather than lzf so any HDF5 tool can read it
@@ -240,8 +249,11 @@ def _write(f: h5py.File, res: SimulationResult) -> None:
     )
     _describe(ds, NU_UNITS, "predicted velocity increments Delta nu(k+j|k), j = 1..N",
               NU_COLUMNS)
-    _attach_dimensions(f)
 
+
+def _write_attributes(f: h5py.File, res: SimulationResult) -> None:
+    """The root attributes: format, schema, the run's metadata and how it ended."""
+    meta = res.metadata
     a = f.attrs
     a["format"] = LOG_FORMAT
     a["schema_version"] = SCHEMA_VERSION
@@ -268,6 +280,14 @@ def _write(f: h5py.File, res: SimulationResult) -> None:
     for key in _OBSERVER_ATTRS:
         if key in meta:
             a[key] = str(meta[key])
+
+
+def _write(f: h5py.File, res: SimulationResult) -> None:
+    _write_series(f, res)
+    _write_solver(f, res)
+    _write_prediction(f, res)
+    _attach_dimensions(f)
+    _write_attributes(f, res)
 
 
 def write_log(result: SimulationResult, path: str | Path) -> Path:
@@ -459,6 +479,48 @@ def read_log(path: str | Path) -> SimulationResult:
             raise _bad(path, "truncated: the file is shorter than its HDF5 header says "
                              "(a copy or write was cut off)") from None
         raise _bad(path, f"cannot be read, the file is damaged (HDF5 says: {exc})") from None
+
+
+@dataclass(frozen=True)
+class LogSummary:
+    """What a quick look at a log tells (`read_log_summary`).
+
+    Attributes
+    ----------
+    scenario : str or None
+        The stored scenario's TOML text (None: the attribute is missing).
+    rows : int
+        Rows of ``/time``.
+    complete : bool or None
+        The root attribute ``complete`` (None: missing).
+    step_time : (rows,) array or None
+        ``/solver/step_time``, the controller's wall time per step, s (None: missing).
+    """
+
+    scenario: str | None
+    rows: int
+    complete: bool | None
+    step_time: np.ndarray | None
+
+
+def read_log_summary(path: str | Path) -> LogSummary:
+    """A few figures of a log, read without `read_log`'s checks of the schema: quick, and
+    they read a log another auvctl version wrote (the bench's replay cache, the log of a
+    ``simulate`` child process).
+
+    Raises
+    ------
+    OSError, KeyError, ValueError, TypeError
+        As h5py does: the file cannot be read or has no ``/time``.
+    """
+    with h5py.File(path, "r") as f:
+        a = f.attrs
+        scenario = _text(a["scenario"]) if "scenario" in a else None
+        rows = len(f["time"])
+        complete = bool(a["complete"]) if "complete" in a else None
+        step = f.get("solver/step_time")
+        step_time = None if step is None else np.asarray(step[()], dtype=float)
+    return LogSummary(scenario, rows, complete, step_time)
 
 
 def scenario_from_log(path: str | Path, overrides: Sequence[str] = ()) -> LoadedScenario:

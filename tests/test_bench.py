@@ -19,7 +19,6 @@ from auvctl.bench import (
     ReplayRun,
     Variant,
     agreement,
-    available_qp_solvers,
     load_bench_scenario,
     load_replay,
     median_over_repeats,
@@ -30,6 +29,7 @@ from auvctl.bench import (
     step_statistics,
 )
 from auvctl.controller.base import ControlStep, SolveStatus
+from auvctl.controller.solve import qp_solvers
 
 SHORT = ["simulation.duration=3"]  # 30 control steps, 31 rows
 
@@ -165,7 +165,7 @@ def test_statistics_of_a_hand_made_run():
         degraded=np.zeros(n, bool),
     )
     mask = np.arange(n) >= 1  # 100 steps: 99 of 2 ms and one of 100 ms
-    st = step_statistics(run, mask)
+    st = step_statistics(run, mask).to_dict()
     assert st["steps"] == 100
     s = st["step_ms"]
     assert s["median"] == pytest.approx(2.0)
@@ -186,12 +186,12 @@ def test_agreement_is_the_largest_difference_relative_to_tau_max():
     tau = ref.copy()
     tau[1, 1] = 3.0  # 3 N of 600 N: 5e-3
     tau[2, 4] = -0.6  # 0.6 N m of 300 N m: 2e-3
-    a = agreement(tau, ref, tau_max, ["a", "b", "c"])
+    a = agreement(tau, ref, tau_max, ["a", "b", "c"]).to_dict()
     assert a["max_abs"] == pytest.approx(3.0)
     assert a["max_rel"] == pytest.approx(5e-3)
     assert (a["step"], a["phase"]) == (1, "b")
     assert a["within_tolerance"] is False
-    assert agreement(ref, ref, tau_max)["within_tolerance"] is True
+    assert agreement(ref, ref, tau_max).to_dict()["within_tolerance"] is True
 
 
 def test_median_over_repeats_is_taken_per_figure():
@@ -257,15 +257,15 @@ def test_bench_command_writes_every_figure(tmp_path, monkeypatch):
     assert sim["peak_rss_mb"] > 0 and sim["log_mb"] > 0
     check_times(sim["step_ms"])
 
-    # the plant on the replayed intervals, three writings of one model
+    # the plant on the replayed intervals, the plant runs use and the numpy reference path
     pl = report["plant"]
-    assert pl["intervals"] == {"plant": 30, "numpy": 30, "plain_numpy": 30}
-    for key in ("interval_ms", "numpy_interval_ms", "plain_numpy_interval_ms"):
+    assert pl["intervals"] == {"plant": 30, "numpy": 30}
+    for key in ("interval_ms", "numpy_interval_ms"):
         check_times(pl[key])
-    assert pl["ratio_to_plain_numpy"] > 0 and pl["numpy_ratio_to_plain_numpy"] > 0
+    assert pl["ratio_to_numpy"] > 0
     # the compiled kernel reproduces the numpy path to the bit (no numba: it is that path)
     assert pl["max_abs_difference"] == 0.0
-    assert "per interval" in result.output and "a plain numpy RK4" in result.output
+    assert "per interval" in result.output and "the numpy reference path" in result.output
 
     # a whole run in parts: disjoint parts of one measured total, so they cannot exceed
     # it, and with the measured remainder ("other") the shares sum to one
@@ -287,11 +287,11 @@ def test_bench_command_writes_every_figure(tmp_path, monkeypatch):
 
 
 def test_solvers_side_by_side_agree_with_the_default_path(tmp_path):
-    if "DAQP" not in available_qp_solvers():
+    if "DAQP" not in qp_solvers():
         pytest.skip("DAQP is not installed")
     report = run_bench("case2_test1", overrides=SHORT, solvers=["clarabel", "daqp"],
                        formulations=["condensed"], interfaces=["cvxpy", "direct"], steps=20,
-                       simulate=False, cache_dir=tmp_path)
+                       simulate=False, cache_dir=tmp_path).to_dict()
     labels = [v["label"] for v in report["variants"]]
     # the direct interface exists for DAQP on the condensed QPs only
     assert labels == ["CLARABEL/sparse", "CLARABEL/condensed", "DAQP/condensed",
@@ -434,12 +434,12 @@ def test_run_shares_time_the_estimator_when_the_scenario_has_one():
     from auvctl.scenario import load_scenario
 
     loaded = load_scenario("case1_sensors", ["simulation.duration=2"])
-    sh = run_shares(loaded, 21)
+    sh = run_shares(loaded, 21).to_dict()
     est = sh["estimator_step_ms"]
     assert 0 < est["median"] <= est["p99"]
     assert sh["seconds"]["estimator"] >= 21 * est["median"] / 1e3 * 0.5
     assert sh["seconds"]["estimator"] <= 21 * est["p99"] / 1e3 + 1e-12
     assert sum(sh["seconds"].values()) == pytest.approx(sh["total_s"], rel=1e-9)
     # no estimator: no such part
-    plain = run_shares(load_scenario("case2_test1", ["simulation.duration=1"]), 11)
+    plain = run_shares(load_scenario("case2_test1", ["simulation.duration=1"]), 11).to_dict()
     assert plain["estimator_step_ms"] is None and "estimator" not in plain["seconds"]

@@ -12,12 +12,43 @@ import numpy as np
 import pytest
 from cli_helpers import fresh_python
 
-from auvctl.bench import numpy_rk4_advance
 from auvctl.environment import WaveModel, WaveParameters
 from auvctl.plant_kernel import interval_kernel
 from auvctl.simulator import COMPILE_AFTER, Plant
 
 pytest.importorskip("numba")
+
+
+def numpy_rk4_advance(plant, x, tau, Ts, substeps):
+    """A plain numpy RK4 of eq. (12), written with the 6x6 matrices of Appendix A
+    (``J(eta)``, ``C(nu_r)``, ``D(nu_r)``, ``g(eta)``, ``M^-1``): a second writing of the
+    model. Same sub-steps, held input and wave forces as `Plant.advance` (it advances
+    ``plant.waves``)."""
+    from auvctl.environment import current_body
+    from auvctl.kinematics import kinematics_matrix
+
+    veh, vc = plant.vehicle, plant.current_ned
+
+    def f(x, tw):
+        eta, nu = x[:6], x[6:]
+        nu_r = nu - current_body(eta, vc) if vc is not None else nu
+        rhs = tau + tw - veh.coriolis(nu_r) @ nu_r
+        if plant.damping:
+            rhs = rhs - veh.damping(nu_r) @ nu_r
+        if plant.restoring:
+            rhs = rhs - veh.restoring(eta)
+        return np.concatenate((kinematics_matrix(eta) @ nu, veh.M_inv @ rhs))
+
+    h = Ts / substeps
+    for _ in range(substeps):
+        tw = plant.waves.force()
+        k1 = f(x, tw)
+        k2 = f(x + 0.5 * h * k1, tw)
+        k3 = f(x + 0.5 * h * k2, tw)
+        k4 = f(x + h * k3, tw)
+        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        plant.waves.advance()
+    return x
 
 
 def _plant(vehicle, compiled, seed, waves, independent, current, restoring, damping):
@@ -60,8 +91,8 @@ def test_kernel_matches_the_numpy_model_across_states_inputs_and_switches(
 
 
 def test_the_numpy_path_is_eq_12_written_with_matrices(vehicle):
-    # the reference itself against a second writing with the Appendix A matrices (the
-    # bench's yardstick), waves and current on and off
+    # the reference itself against a second writing with the Appendix A matrices, waves
+    # and current on and off
     rng = np.random.default_rng(4)
     for trial in range(8):
         current = rng.normal(0, 0.3, 3) if trial % 2 else None

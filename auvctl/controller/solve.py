@@ -70,6 +70,30 @@ def qp_solvers() -> tuple[str, ...]:
     return tuple(installed_qp_solvers())
 
 
+#: `why_not_qp_solver`'s answer for a name CVXPY does not know (most likely a typo)
+UNKNOWN_SOLVER = "not a CVXPY solver"
+
+
+def why_not_qp_solver(name: str) -> str | None:
+    """Why the CVXPY solver ``name`` (upper case) cannot solve the controller's QPs here.
+
+    Returns
+    -------
+    str or None
+        None when it can (one of `qp_solvers`); else ``"installed, but does not solve
+        QPs in CVXPY"``, ``"not installed"`` (a solver CVXPY knows) or `UNKNOWN_SOLVER`.
+    """
+    from cvxpy.reductions.solvers.defines import CONIC_SOLVERS, QP_SOLVERS
+
+    if name in qp_solvers():
+        return None
+    if name in cp.installed_solvers():
+        return "installed, but does not solve QPs in CVXPY"
+    if name in QP_SOLVERS or name in CONIC_SOLVERS:
+        return "not installed"
+    return UNKNOWN_SOLVER
+
+
 @functools.lru_cache(maxsize=64)
 def _rejected_options(name: str, options: tuple[tuple[str, Any], ...]) -> str | None:
     """Why ``name`` cannot solve a two-variable QP with ``options`` (None: it can).
