@@ -17,7 +17,7 @@ import auvctl.log as log_module
 from auvctl import __version__
 from auvctl.controller.base import Fallback, SolveStatus
 from auvctl.errors import InputError
-from auvctl.log import SCHEMA_VERSION, read_log, write_log
+from auvctl.log import SCHEMA_VERSION, read_log, read_log_summary, write_log
 from auvctl.run import run_scenario
 from auvctl.scenario import ControllerSettings, load_scenario, scenario_from_text
 from auvctl.simulator import SOLVER_FIELDS
@@ -256,6 +256,23 @@ def test_partial_run_round_trips_with_its_stop_reason(run, tmp_path):
     assert back.stop_reason == "|theta| reached pi/2 at t = 0.500 s"
     assert back.metadata["complete"] is False
     np.testing.assert_array_equal(back.eta, run.eta[:5])
+
+
+def test_the_summary_reads_rows_scenario_and_step_times_without_the_schema(run, tmp_path):
+    head = read_log_summary(write_log(run, tmp_path / "full.h5"))
+    assert head.rows == ROWS and head.complete is True
+    assert head.scenario == run.metadata["scenario"]
+    np.testing.assert_array_equal(head.step_time, run.step_time)
+    # a file of another writer: what it lacks is None, not an error (but /time)
+    with h5py.File(tmp_path / "other.h5", "w") as f:
+        f["time"] = np.arange(3.0)
+    other = read_log_summary(tmp_path / "other.h5")
+    assert (other.rows, other.scenario, other.complete, other.step_time) == (3, None, None,
+                                                                             None)
+    with h5py.File(tmp_path / "none.h5", "w"):
+        pass
+    with pytest.raises(KeyError):
+        read_log_summary(tmp_path / "none.h5")
 
 
 def test_empty_run_and_no_overrides_round_trip(run, tmp_path):

@@ -1,8 +1,13 @@
 """The bench's report as typed objects, and its JSON file (`write_report`).
 
 Every figure of `outputs/bench.json` is a field here, in the file's order: `to_dict`
-gives the JSON layout (``report_version`` 1), with NaN written as null. Times are in ms
-unless a name ends in ``_s``; sizes in MB (1e6 bytes).
+gives the JSON layout, with NaN written as null. Times are in ms unless a name ends in
+``_s``; sizes in MB (1e6 bytes).
+
+Layout versions: 1 timed the plant against a plain numpy RK4 written for the bench
+(``plain_numpy_interval_ms``, ``ratio_to_plain_numpy``, ``numpy_ratio_to_plain_numpy``);
+2 times it against the numpy reference path of the plant (``ratio_to_numpy``), the rest
+unchanged.
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ import numpy as np
 from auvctl.bench.variants import Skipped
 
 #: version of the JSON report's layout
-REPORT_VERSION = 1
+REPORT_VERSION = 2
 #: relative |tau| agreement asked of a faster solver option (issue 5)
 AGREEMENT_TOLERANCE = 1e-3
 REPLAY_NOTE = ("step 0 (compile) is reported as first_step_ms and left out of the "
