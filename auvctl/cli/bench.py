@@ -9,11 +9,9 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from rich import box
 from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeRemainingColumn
-from rich.table import Table
 
 from auvctl.cli.common import (
     EXIT_FAILED,
@@ -71,126 +69,6 @@ class _BenchProgress:
             self.progress.update(self.task, completed=done, total=total)
         elif done == total and total > 1:
             err.print(f"  {escape(title)}: {total} steps in {time.perf_counter() - self.t0:.1f} s")
-
-
-def _ms(v: float | None, digits: int = 2) -> str:
-    return "—" if v is None else f"{v:.{digits}f}"
-
-
-def _pair(d: dict, a: str = "median", b: str = "p99", digits: int = 2) -> str:
-    if d.get(a) is None:
-        return "—"
-    return f"{d[a]:.{digits}f}/{d[b]:.{digits}f}"
-
-
-def _pct(v: float | None) -> str:
-    return "—" if v is None else f"{100 * v:.0f}"
-
-
-def _bench_phase_table(v: dict) -> Table:
-    t = Table(title=f"{v['label']}: controller step per phase, ms "
-                    f"(build {v['build_ms']:.1f} ms, first step {v['first_step_ms']:.1f} ms)",
-              title_justify="left", box=box.SIMPLE_HEAD, padding=(0, 1),
-              caption="update: LPV model + parameters (the step minus its solve calls). "
-                      "Parts and iterations: median/p99. skip: governor skipped.",
-              caption_justify="left")
-    for head in ("phase", "steps", "median", "p90", "p99", "max", "update", "governor",
-                 "mpc", "gov it.", "mpc it.", "skip %", "fallbk"):
-        t.add_column(head, justify="left" if head == "phase" else "right")
-    rows = [("overall", v["overall"]), *v["phases"].items()]
-    for name, st in rows:
-        qp = st["qp"]
-        gov, mpc = qp.get("governor", {}), qp.get("mpc", {})
-        s = st["step_ms"]
-        t.add_row(name, str(st["steps"]), _ms(s["median"]), _ms(s["p90"]), _ms(s["p99"]),
-                  _ms(s["max"]), _pair(st["update_ms"]),
-                  _pair(gov.get("time_ms", {})), _pair(mpc.get("time_ms", {})),
-                  _pair(gov.get("iterations", {}), digits=0),
-                  _pair(mpc.get("iterations", {}), digits=0),
-                  _pct(st["governor_skipped_fraction"]), str(st["fallbacks"]))
-    return t
-
-
-def _bench_solver_table(report: dict) -> Table:
-    t = Table(title="solvers side by side (overall, ms); agreement with "
-                    f"{report['variants'][0]['label']}: largest |Δτ(k)|",
-              title_justify="left", box=box.SIMPLE_HEAD, padding=(0, 1),
-              caption=f"rel = |Δτ| / τ_max; target {report['agreement_tolerance']:g}. "
-                      "× = median / fastest median", caption_justify="left")
-    for head in ("solver", "form", "build", "first", "median", "p99", "max", "×",
-                 "mpc it.", "skip %", "fallbk", "|Δτ| N", "rel"):
-        t.add_column(head, justify="left" if head in ("solver", "form") else "right")
-    for v in report["variants"]:
-        o, a = v["overall"], v["agreement"]
-        mpc = o["qp"].get("mpc", {})
-        ok = a["within_tolerance"]
-        rel = "—" if a["max_rel"] is None else f"[{'green' if ok else 'red'}]{a['max_rel']:.1e}[/]"
-        form = v["formulation"] + ("" if v["interface"] == "cvxpy" else f"/{v['interface']}")
-        t.add_row(v["solver"] + (" (ref)" if v["reference"] else ""), form,
-                  _ms(v["build_ms"], 1), _ms(v["first_step_ms"], 1),
-                  _ms(o["step_ms"]["median"]), _ms(o["step_ms"]["p99"]),
-                  _ms(o["step_ms"]["max"]),
-                  _ms(v["ratio_to_fastest"], 2), _pair(mpc.get("iterations", {}), digits=0),
-                  _pct(o["governor_skipped_fraction"]), str(o["fallbacks"]),
-                  "—" if a["max_abs"] is None else f"{a['max_abs']:.2g}", rel)
-    return t
-
-
-def _print_bench(report: dict, path: Path) -> None:
-    wide = out if out.is_terminal else Console(file=out.file, width=140, highlight=False)
-    r, sc, m = report["replay"], report["scenario"], report["machine"]
-    phases = ", ".join(f"{k} {n}" for k, n in r["phases"].items())
-    wide.print(f"bench of [bold]{escape(sc['name'])}[/]: {r['timed_steps']} timed steps "
-               f"({escape(phases)}) replayed from {escape(r['log'])}"
-               f"{' (reused)' if r['reused'] else ''}, repeat {report['repeat']}",
-               soft_wrap=True)
-    variants = report["variants"]
-    wide.print(_bench_phase_table(variants[0]))
-    fastest = min((v for v in variants if v["overall"]["step_ms"]["median"] is not None),
-                  key=lambda v: v["overall"]["step_ms"]["median"], default=None)
-    if fastest is not None and fastest is not variants[0]:
-        wide.print(_bench_phase_table(fastest))
-    if len(variants) > 1:
-        wide.print(_bench_solver_table(report))
-    for sk in report["skipped"]:
-        wide.print(f"skipped {escape(sk['solver'])}: {escape(sk['reason'])}")
-    pl = report.get("plant")
-    if pl is not None:
-        wide.print(
-            f"plant ({'compiled' if pl['compiled'] else 'numpy'}, {pl['substeps']} RK4 "
-            f"sub-steps): {_ms(pl['interval_ms']['median'])} ms per interval (median), "
-            f"{pl['ratio_to_plain_numpy']:.3f}x a plain numpy RK4 of the same model "
-            f"({_ms(pl['plain_numpy_interval_ms']['median'])} ms); the numpy reference path "
-            f"{_ms(pl['numpy_interval_ms']['median'])} ms", soft_wrap=True)
-    sh = report.get("shares")
-    if sh is not None:
-        parts = ", ".join(f"{k.removeprefix('controller_')} {100 * v:.0f} %"
-                          for k, v in sh["shares"].items())
-        wide.print(f"a whole run in this process ({sh['rows']} rows, "
-                   f"{sh['total_s']:.1f} s): {parts}", soft_wrap=True)
-        est = sh.get("estimator_step_ms")
-        if est is not None:
-            wide.print(f"estimator update per step: median {_ms(est['median'], 3)} ms, p99 "
-                       f"{_ms(est['p99'], 3)} ms", soft_wrap=True)
-    sim = report["simulate"]
-    if sim is not None:
-        if sim.get("rows") is None:
-            wide.print(f"[red]simulate failed[/] (exit code {sim['exit_code']}): "
-                       f"{escape(str(sim.get('error') or ''))}", soft_wrap=True)
-        else:
-            st = sim["step_ms"]
-            wide.print(
-                f"simulate {escape(sc['name'])} (subprocess): {sim['wall_s']:.1f} s wall for "
-                f"{sim['simulated_s']:g} s simulated (real-time factor "
-                f"{sim['real_time_factor']:.1f}), peak memory {sim['peak_rss_mb']:.0f} MB, "
-                f"log {sim['log_mb']:.1f} MB, controller step median {_ms(st['median'])} ms, "
-                f"p99 {_ms(st['p99'])} ms, exit code {sim['exit_code']}", soft_wrap=True)
-    load = m.get("load_average") or []
-    wide.print(f"machine: {escape(str(m['cpu']))}, {m['cores']} cores, load "
-               f"{' '.join(f'{x:.2f}' for x in load)}; python {m['python']}, cvxpy "
-               f"{m['versions'].get('cvxpy')}, clarabel {m['versions'].get('clarabel')}",
-               soft_wrap=True)
-    wide.print(f"report written to [bold]{escape(str(path))}[/]", soft_wrap=True)
 
 
 HELP = paragraphs(
@@ -272,6 +150,7 @@ def bench(scenario: ScenarioArg = None, solvers: SolversOption = None,
         raise typer.BadParameter("no solver given", param_hint="--solvers")
     with user_errors():
         from auvctl.bench import run_bench, write_report
+        from auvctl.bench.tables import print_report
 
         check_writable(output, "the JSON report")
         try:
@@ -287,11 +166,12 @@ def bench(scenario: ScenarioArg = None, solvers: SolversOption = None,
             fail("bench interrupted; no report written", EXIT_INTERRUPTED)
         report_warnings(caught)
         path = write_report(report, output)
-    _print_bench(report, path)
-    sim = report["simulate"]
-    if sim is not None and (sim["exit_code"] != 0 or sim.get("rows") is None):
-        fail(f"the simulate subprocess failed (exit code {sim['exit_code']}): "
-             f"{sim.get('error') or ''}".strip(), EXIT_FAILED)
+    print_report(report, path, out if out.is_terminal else Console(
+        file=out.file, width=140, highlight=False))
+    sim = report.simulate
+    if sim is not None and sim.failed:
+        fail(f"the simulate subprocess failed (exit code {sim.exit_code}): "
+             f"{sim.error or ''}".strip(), EXIT_FAILED)
 
 
 def _chosen(choice: StrEnum | None, both: tuple[str, str]) -> list[str] | None:
