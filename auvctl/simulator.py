@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from auvctl import plant_kernel
 from auvctl.controller.base import Controller, ControlStep
 from auvctl.environment import WaveModel, current_body
 from auvctl.estimator.base import Estimator
@@ -43,7 +44,8 @@ class Plant:
     compiled : bool
         Integrate with the numba kernel (`auvctl.plant_kernel`, the same numbers bit for
         bit) when numba is installed and ``AUVCTL_PLANT`` is not ``numpy``; False: the
-        numpy reference path, `Vehicle.state_derivative` and `WaveModel` step by step.
+        numpy reference path: the same `auvctl.dynamics.rk4_interval` run in CPython, and
+        `WaveModel` step by step.
     compile_after : int
         Intervals integrated on the numpy path before the kernel takes over (the same
         numbers, so the switch changes nothing): a short run never pays for importing
@@ -80,38 +82,27 @@ class Plant:
             self.advance_calls += 1
 
     def _advance(self, x: Array, tau: Array, Ts: float, substeps: int) -> Array:
-        h = Ts / substeps
         use = self.compiled and self.advance_calls >= self.compile_after
         kernel = self._kernel() if use else None
         if kernel is not None:
-            from auvctl.plant_kernel import advance_compiled
-
-            tw = self.waves.forces(substeps)
-            vc = self.current_ned
-            return advance_compiled(
-                kernel, self._kernel_model, np.asarray(x, dtype=float),
-                np.asarray(tau, dtype=float), float(h), tw,
-                None if vc is None else np.asarray(vc, dtype=float),
-                bool(self.restoring), bool(self.damping))
-        f = self.derivative
-        for _ in range(substeps):
-            tw = self.waves.force()
-            k1 = f(x, tau, tw)
-            k2 = f(x + 0.5 * h * k1, tau, tw)
-            k3 = f(x + 0.5 * h * k2, tau, tw)
-            k4 = f(x + h * k3, tau, tw)
-            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-            self.waves.advance()
-        return x
+            tw = self.waves.forces(substeps)  # the same stream, batched
+        else:  # step by step, as a `WaveModel` subclass may define only these
+            tw = np.empty((substeps, 6))
+            for s in range(substeps):
+                tw[s] = self.waves.force()
+                self.waves.advance()
+        vc = self.current_ned
+        return plant_kernel.advance(
+            kernel, self.vehicle.data, np.asarray(x, dtype=float),
+            np.asarray(tau, dtype=float), float(Ts / substeps), tw,
+            None if vc is None else np.asarray(vc, dtype=float),
+            bool(self.restoring), bool(self.damping))
 
     def _kernel(self):
-        """The compiled interval kernel with this vehicle's numbers, or None (numpy)."""
-        from auvctl.plant_kernel import KernelModel, interval_kernel
-
-        kernel = interval_kernel()
-        km = self._kernel_model
-        if kernel is not None and (km is None or km.vehicle is not self.vehicle):
-            self._kernel_model = KernelModel(self.vehicle)
+        """The compiled interval kernel, or None (numpy)."""
+        kernel = plant_kernel.interval_kernel()
+        if kernel is not None:
+            self._kernel_model = self.vehicle.data
         return kernel
 
 
@@ -314,6 +305,24 @@ def _observe(res: SimulationResult, k: int, x: Array, tau_prev: Array,
     return x_hat
 
 
+def _failed(res: SimulationResult, k: int, what: str, t: float,
+            exc: Exception) -> SimulationResult:
+    """End the run at row ``k`` (not kept) after the ``what`` failed at ``t`` (s)."""
+    res.complete = False
+    res.stop_reason = f"{what} failed at t = {t:.3f} s ({type(exc).__name__}: {exc})"
+    res.truncate(k)
+    return res
+
+
+def _diverged(x: Array, t: float) -> str:
+    """Why the plant's state ``x`` at ``t`` (s) ends the run, or ``""``."""
+    if not np.all(np.isfinite(x)):
+        return f"non-finite state at t = {t:.3f} s"
+    if abs(x[4]) >= PITCH_STOP:
+        return f"|theta| reached pi/2 at t = {t:.3f} s"
+    return ""
+
+
 def simulate(
     plant: Plant,
     controller: Controller,
@@ -381,11 +390,7 @@ def simulate(
             try:
                 x_hat = _observe(res, k, x, tau_prev, sensor, estimator)
             except (ValueError, ArithmeticError) as exc:  # as for the controller below
-                res.complete = False
-                res.stop_reason = (f"estimator failed at t = {t:.3f} s "
-                                   f"({type(exc).__name__}: {exc})")
-                res.truncate(k)
-                return res
+                return _failed(res, k, "estimator", t, exc)
             if x_hat_prev is None:
                 x_hat_prev = x_hat.copy()
             t0 = _time.perf_counter()
@@ -395,12 +400,8 @@ def simulate(
                 # a numerical failure on this state (e.g. a factorisation of the model of a
                 # diverging plant, LinAlgError is a ValueError) ends the run as a diverged
                 # plant does: cleanly, keeping the rows so far; a programming error
-                # (TypeError, AttributeError...) still raises
-                res.complete = False
-                res.stop_reason = (f"controller failed at t = {t:.3f} s "
-                                   f"({type(exc).__name__}: {exc})")
-                res.truncate(k)  # row k has a state but no input
-                return res
+                # (TypeError, AttributeError...) still raises; row k has a state but no input
+                return _failed(res, k, "controller", t, exc)
             dt = _time.perf_counter() - t0
             res.step_time[k] = dt
             _record(res, k, out)
@@ -409,12 +410,9 @@ def simulate(
             if k == n - 1:
                 break
             x_next = plant.advance(x, np.asarray(out.tau, dtype=float), Ts, substeps)
-            if not np.all(np.isfinite(x_next)):
-                res.complete, res.stop_reason = False, f"non-finite state at t = {t + Ts:.3f} s"
-                break
-            if abs(x_next[4]) >= PITCH_STOP:
-                res.complete = False
-                res.stop_reason = f"|theta| reached pi/2 at t = {t + Ts:.3f} s"
+            stop = _diverged(x_next, t + Ts)
+            if stop:
+                res.complete, res.stop_reason = False, stop
                 break
             x_hat_prev, x, tau_prev = x_hat, x_next, np.asarray(out.tau, dtype=float)
     except KeyboardInterrupt:

@@ -16,6 +16,8 @@ from typing import Annotated
 import numpy as np
 from pydantic import Field, PositiveFloat, model_validator
 
+from auvctl import dynamics
+from auvctl.dynamics import VehicleData
 from auvctl.errors import InputError, Problem
 from auvctl.kinematics import Array, kinematics_matrix, skew
 from auvctl.validation import KeyedValueError, StrictModel, read_toml, validate
@@ -186,9 +188,8 @@ class Vehicle:
     M: Array = field(repr=False)
     M_inv: Array = field(repr=False)
     D_coef: Array = field(repr=False)
-    _M_rows: tuple = field(repr=False, compare=False, default=())
-    _Minv_rows: tuple = field(repr=False, compare=False, default=())
-    _D_entries: tuple = field(repr=False, compare=False, default=())
+    #: the numbers laid out for `auvctl.dynamics` (its arrays and lists)
+    data: VehicleData = field(repr=False, compare=False, default=None)
 
     @classmethod
     def from_spec(cls, spec: VehicleFile) -> Vehicle:
@@ -202,11 +203,8 @@ class Vehicle:
             M=M,
             M_inv=M_inv,
             D_coef=D,
-            _M_rows=tuple(tuple(row) for row in M.tolist()),
-            _Minv_rows=tuple(tuple(row) for row in M_inv.tolist()),
-            _D_entries=tuple(
-                (i, j, float(D[i, j])) for i in range(6) for j in range(6) if D[i, j] != 0
-            ),
+            data=VehicleData(M, M_inv, D, spec.rigid_body.W, spec.rigid_body.B,
+                             spec.rigid_body.r_g, spec.rigid_body.r_b),
         )
 
     # --- model pieces (Appendix A) ---------------------------------------------------
@@ -283,55 +281,19 @@ class Vehicle:
         -------
         (12,) array
         """
-        # Scalar arithmetic: this runs 40 times per control step, and on 6-vectors plain
-        # floats are several times faster than numpy calls.
-        _, _, _, phi, theta, psi, u, v, w, p, q, r = x.tolist()
-        cf, sf = math.cos(phi), math.sin(phi)
-        ct, st = math.cos(theta), math.sin(theta)
-        cp, sp = math.cos(psi), math.sin(psi)
-        R = (
-            (cp * ct, -sp * cf + cp * st * sf, sp * sf + cp * cf * st),
-            (sp * ct, cp * cf + sf * st * sp, -cp * sf + st * sp * cf),
-            (-st, ct * sf, ct * cf),
-        )
-        ur, vr, wr = u, v, w
-        if current_ned is not None:
-            c0, c1, c2 = float(current_ned[0]), float(current_ned[1]), float(current_ned[2])
-            ur -= R[0][0] * c0 + R[1][0] * c1 + R[2][0] * c2
-            vr -= R[0][1] * c0 + R[1][1] * c1 + R[2][1] * c2
-            wr -= R[0][2] * c0 + R[1][2] * c1 + R[2][2] * c2
-        nr = (ur, vr, wr, p, q, r)
-        Mt = self._M_rows
-        a = [sum(mi * ni for mi, ni in zip(row, nr, strict=True)) for row in Mt]
-        # C(nu_r) nu_r = [nu2 x a1 ; nu1 x a1 + nu2 x a2] with a = M nu_r, moved to the RHS
-        f = list(tau.tolist())
-        f[0] -= q * a[2] - r * a[1]
-        f[1] -= r * a[0] - p * a[2]
-        f[2] -= p * a[1] - q * a[0]
-        f[3] -= vr * a[2] - wr * a[1] + q * a[5] - r * a[4]
-        f[4] -= wr * a[0] - ur * a[2] + r * a[3] - p * a[5]
-        f[5] -= ur * a[1] - vr * a[0] + p * a[4] - q * a[3]
-        if damping:
-            sq = [abs(n) * n for n in nr]
-            for i, j, d in self._D_entries:
-                f[i] += d * sq[j]
-        if restoring:
-            for i, g in enumerate(self.restoring(x[:6]).tolist()):
-                f[i] -= g
-        if tau_wave is not None:
-            for i, tw in enumerate(tau_wave.tolist()):
-                f[i] += tw
+        # `auvctl.dynamics` on Python floats: this runs 40 times per control step, and on
+        # 6-vectors plain floats are several times faster than numpy calls
+        M, Minv, d_i, d_j, d_v, g_par = self.data.python
         out = np.empty(12)
-        out[0] = R[0][0] * u + R[0][1] * v + R[0][2] * w
-        out[1] = R[1][0] * u + R[1][1] * v + R[1][2] * w
-        out[2] = R[2][0] * u + R[2][1] * v + R[2][2] * w
-        tt = st / ct
-        out[3] = p + sf * tt * q + cf * tt * r
-        out[4] = cf * q - sf * r
-        out[5] = (sf * q + cf * r) / ct
-        for i, row in enumerate(self._Minv_rows):
-            out[6 + i] = sum(mi * fi for mi, fi in zip(row, f, strict=True))
+        tw = _ZERO6 if tau_wave is None else tau_wave.tolist()
+        vc = _ZERO3 if current_ned is None else [float(c) for c in current_ned[:3]]
+        dynamics.state_derivative(x.tolist(), tau.tolist(), tw, M, Minv, d_i, d_j, d_v, g_par,
+                                  vc, current_ned is not None, restoring, damping,
+                                  [[0.0] * 6, [0.0] * 6, [0.0] * 6], out)
         return out
+
+
+_ZERO3, _ZERO6 = [0.0] * 3, [0.0] * 6
 
 
 def vehicle_path(name_or_path: str | Path) -> Path:

@@ -33,7 +33,8 @@ from typing import Any
 
 import numpy as np
 
-from auvctl.jit import LazyKernel, njit_cached
+from auvctl import dynamics
+from auvctl.jit import LazyKernel, compile_kernels
 from auvctl.kinematics import Array
 
 #: ``AUVCTL_CONTROLLER_KERNEL=numpy`` keeps the fast path on the numpy reference
@@ -189,52 +190,34 @@ def _check(Ad, TsJ1, TsJ2, Bnu, x, x_prev, plan, N, tau_prev, tau_max, vmax, the
 
 def _lpv(x, Ts, M, Minv, Dcoef, sigma2, TsJ1, TsJ2, Ad
          ):  # pragma: no cover - compiled (tested against numpy)
-    """`auvctl.controller.lpv.lpv_model`'s blocks into ``TsJ1``, ``TsJ2``, ``Ad``, the
-    formulas of `auvctl.vehicle.Vehicle.coriolis`, ``damping`` and of
-    `auvctl.kinematics`. Returns whether ``Ad`` provably has no singular value below
-    ``sqrt(sigma2)``: the Cholesky factorisation of ``Ad^T Ad - sigma2 I`` exists (a
-    6x6 one, in place of `ad_message`'s SVD on the steps where it succeeds)."""
-    phi, theta, psi = x[3], x[4], x[5]
-    cf, sf = math.cos(phi), math.sin(phi)
-    ct, st = math.cos(theta), math.sin(theta)
-    cp, sp = math.cos(psi), math.sin(psi)
-    tt = math.tan(theta)
-    TsJ1[0, 0], TsJ1[0, 1], TsJ1[0, 2] = Ts * (cp * ct), Ts * (-sp * cf + cp * st * sf), \
-        Ts * (sp * sf + cp * cf * st)
-    TsJ1[1, 0], TsJ1[1, 1], TsJ1[1, 2] = Ts * (sp * ct), Ts * (cp * cf + sf * st * sp), \
-        Ts * (-cp * sf + st * sp * cf)
-    TsJ1[2, 0], TsJ1[2, 1], TsJ1[2, 2] = Ts * -st, Ts * (ct * sf), Ts * (ct * cf)
-    TsJ2[0, 0], TsJ2[0, 1], TsJ2[0, 2] = Ts * 1.0, Ts * (sf * tt), Ts * (cf * tt)
-    TsJ2[1, 0], TsJ2[1, 1], TsJ2[1, 2] = Ts * 0.0, Ts * cf, Ts * -sf
-    TsJ2[2, 0], TsJ2[2, 1], TsJ2[2, 2] = Ts * 0.0, Ts * (sf / ct), Ts * (cf / ct)
-    # C(nu) + D(nu): C's blocks -S(M11 nu1 + M12 nu2), -S(M21 nu1 + M22 nu2); D = -Dcoef |nu|
-    a = np.zeros(6)
-    for i in range(6):
-        acc = 0.0
-        for j in range(6):
-            acc += M[i, j] * x[6 + j]
-        a[i] = acc
-    CD = np.zeros((6, 6))
-    for blk in range(3):  # (rows, cols, a-part) of the three -S(.) blocks
-        r0 = 0 if blk == 0 else 3
-        c0 = 0 if blk == 1 else 3
-        o = 3 if blk == 2 else 0
-        CD[r0 + 0, c0 + 1] = a[o + 2]
-        CD[r0 + 0, c0 + 2] = -a[o + 1]
-        CD[r0 + 1, c0 + 0] = -a[o + 2]
-        CD[r0 + 1, c0 + 2] = a[o + 0]
-        CD[r0 + 2, c0 + 0] = a[o + 1]
-        CD[r0 + 2, c0 + 1] = -a[o + 0]
+    """`auvctl.controller.lpv.lpv_model`'s blocks into ``TsJ1``, ``TsJ2``, ``Ad``, from the
+    equations of `auvctl.dynamics` (``J(eta)``, ``C(nu)``, ``D(nu)``). Returns
+    `_far_from_singular` of ``Ad``."""
+    cf, sf, ct, st, cp, sp = dynamics.trig(x[3], x[4], x[5])
+    R = dynamics.rotation(cf, sf, ct, st, cp, sp)
+    T = dynamics.euler_rate_matrix(cf, sf, ct, math.tan(x[4]))  # as `euler_rate_zyx`
+    for i in range(3):
+        for j in range(3):
+            TsJ1[i, j] = Ts * R[3 * i + j]
+            TsJ2[i, j] = Ts * T[3 * i + j]
+    CD, D = np.empty((6, 6)), np.empty((6, 6))
+    dynamics.coriolis_damping(M, Dcoef, x[6:], CD, D)
     for i in range(6):
         for j in range(6):
-            CD[i, j] = CD[i, j] + -Dcoef[i, j] * abs(x[6 + j])
+            CD[i, j] = CD[i, j] + D[i, j]
     for i in range(6):
         for j in range(6):
             acc = 0.0
             for k in range(6):
                 acc += Minv[i, k] * CD[k, j]
             Ad[i, j] = (1.0 if i == j else 0.0) - Ts * acc
-    # Cholesky of Ad^T Ad - sigma2 I: it exists iff every singular value exceeds sqrt(sigma2)
+    return _far_from_singular(Ad, sigma2)
+
+
+def _far_from_singular(Ad, sigma2):  # pragma: no cover - compiled
+    """Whether ``Ad`` (6, 6) provably has no singular value below ``sqrt(sigma2)``: the
+    Cholesky factorisation of ``Ad^T Ad - sigma2 I`` exists (a 6x6 one, in place of
+    `ad_message`'s SVD on the steps where it succeeds)."""
     L = np.zeros((6, 6))
     for i in range(6):
         for j in range(i + 1):
@@ -432,25 +415,9 @@ def _violations(A2, up2, lo2, u, tol, member, out
 
 
 def _compile() -> tuple:
-    """numba-compile both kernels (cached on disk when a cache folder is writable)."""
-    import numba
-
-    def jit(cache: bool) -> tuple:
-        def compiled(f, **callees):
-            """``f`` compiled, calling the compiled ``callees`` by their names."""
-            if callees:
-                f = type(f)(f.__code__, dict(f.__globals__, **callees), f.__name__)
-            return numba.njit(cache=cache, nogil=True)(f)
-
-        predict, rollout, excess, rows, terminal, lpv, gather, violations = (
-            compiled(f) for f in (_predict, _rollout, _nanmax_excess, _rows, _terminal,
-                                  _lpv, _gather, _violations))
-        check = compiled(_check, _rollout=rollout, _nanmax_excess=excess)
-        mpc = compiled(_mpc_data, _rows=rows, _terminal=terminal)
-        gov = compiled(_gov_data, _rows=rows, _terminal=terminal)
-        return predict, rollout, check, mpc, gov, lpv, gather, violations
-
-    return njit_cached(jit)
+    """numba-compile the kernels with their callees (cached by `auvctl.jit`'s rules)."""
+    return compile_kernels((_predict, _rollout, _check, _mpc_data, _gov_data, _lpv, _gather,
+                            _violations))
 
 
 _kernels = LazyKernel("the compiled controller kernels", ENV_VAR, _compile, "numpy")
@@ -503,17 +470,9 @@ _NO_R = np.empty(0)
 
 
 def frozen_model(kernel, vehicle, x: Array, Ts: float, Bnu: Array) -> tuple[Any, bool]:
-    """`auvctl.controller.lpv.lpv_model` through ``kernel`` (the sixth of `kernels`).
-
-    Parameters
-    ----------
-    vehicle : Vehicle
-    x : (12,) array
-        The state (m, rad, m/s, rad/s).
-    Ts : float
-        s.
-    Bnu : (6, 6) array
-        ``Ts M^-1`` (the model's constant block, computed once by the caller).
+    """`auvctl.controller.lpv.lpv_model` (vehicle, state ``x``, step ``Ts`` as there)
+    through ``kernel`` (the sixth of `kernels`), with ``Bnu = Ts M^-1`` computed once by
+    the caller.
 
     Returns
     -------

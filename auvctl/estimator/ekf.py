@@ -33,9 +33,11 @@ Discretisation, per control step ``Ts`` with ``n = substeps`` sub-steps ``h = Ts
 
 At ``k = 0`` the filter starts from ``s = [z(0); 0]``, ``P = diag(R, initial_std_disturbance^2)``.
 
-The per-step arithmetic is compiled with numba (``cache=True``) in this module; the numpy
-model `auvctl.vehicle.Vehicle.state_derivative` stays the definition of the dynamics, and
-the tests hold the compiled derivative and Jacobian to it.
+The per-step arithmetic is plain functions on the equations of `auvctl.dynamics` (the
+plant's: the filter's mean is the plant's RK4 with the disturbance as its wave force),
+compiled with numba on first use by `auvctl.jit`'s rules; without numba, or with
+``AUVCTL_EKF=numpy``, the same functions run in CPython. The tests hold the derivative
+and the Jacobian to `auvctl.vehicle.Vehicle.state_derivative`.
 """
 
 from __future__ import annotations
@@ -43,14 +45,15 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING
 
-import numba
 import numpy as np
 
+from auvctl import dynamics
 from auvctl.estimator.settings import (
     EXACT_SENSOR_STD_ETA,
     EXACT_SENSOR_STD_NU,
     EstimatorSettings,
 )
+from auvctl.jit import LazyKernel, compile_kernels
 from auvctl.kinematics import Array, wrap_angle
 from auvctl.vehicle import Vehicle
 
@@ -61,71 +64,27 @@ N_STATES = 18
 N_MEASURED = 12
 #: indices of the angles in the measurement (their innovations are wrapped)
 ANGLES = (3, 4, 5)
-
-_jit = numba.njit(cache=True, fastmath=False, nogil=True)
-
-
-def restoring_parameters(vehicle: Vehicle) -> Array:
-    """``[W, B, x_g, y_g, z_g, x_b, y_b, z_b]`` (N, N, m...) for the compiled ``g(eta)``."""
-    rb = vehicle.spec.rigid_body
-    return np.array([rb.W, rb.B, *rb.r_g, *rb.r_b], dtype=float)
+#: ``AUVCTL_EKF=numpy`` runs the filter's arithmetic in CPython instead of compiled
+ENV_VAR = "AUVCTL_EKF"
 
 
-# --- compiled model: derivative and Jacobian of the 18-state continuous dynamics ----------
+# --- the filter's model: derivative and Jacobian of the 18-state continuous dynamics -----
+# Plain functions on `auvctl.dynamics`: compiled through `auvctl.jit` on first use, run in
+# CPython when numba is missing or failed, or ``AUVCTL_EKF=numpy``.
 
 
-@_jit
-def _derivative(s, tau, M, Minv, Dc, gp, out):  # pragma: no cover - compiled
-    """``out = f(s, tau)``, the continuous dynamics of the module docstring."""
-    phi, theta, psi = s[3], s[4], s[5]
-    u, v, w, p, q, r = s[6], s[7], s[8], s[9], s[10], s[11]
-    cf, sf = math.cos(phi), math.sin(phi)
-    ct, st = math.cos(theta), math.sin(theta)
-    cp, sp = math.cos(psi), math.sin(psi)
-    out[0] = cp * ct * u + (-sp * cf + cp * st * sf) * v + (sp * sf + cp * cf * st) * w
-    out[1] = sp * ct * u + (cp * cf + sf * st * sp) * v + (-cp * sf + st * sp * cf) * w
-    out[2] = -st * u + ct * sf * v + ct * cf * w
-    tt = st / ct
-    out[3] = p + sf * tt * q + cf * tt * r
-    out[4] = cf * q - sf * r
-    out[5] = (sf * q + cf * r) / ct
-    a = np.empty(6)
-    for i in range(6):
-        acc = 0.0
-        for j in range(6):
-            acc += M[i, j] * s[6 + j]
-        a[i] = acc
-    W, B = gp[0], gp[1]
-    gx = gp[2] * W - gp[5] * B
-    gy = gp[3] * W - gp[6] * B
-    gz = gp[4] * W - gp[7] * B
-    f = np.empty(6)
-    # tau + d - C(nu) nu - g(eta)
-    f[0] = tau[0] + s[12] - (q * a[2] - r * a[1]) - (W - B) * st
-    f[1] = tau[1] + s[13] - (r * a[0] - p * a[2]) + (W - B) * ct * sf
-    f[2] = tau[2] + s[14] - (p * a[1] - q * a[0]) + (W - B) * ct * cf
-    f[3] = (tau[3] + s[15] - (v * a[2] - w * a[1] + q * a[5] - r * a[4])
-            - (-gy * ct * cf + gz * ct * sf))
-    f[4] = (tau[4] + s[16] - (w * a[0] - u * a[2] + r * a[3] - p * a[5])
-            - (gz * st + gx * ct * cf))
-    f[5] = (tau[5] + s[17] - (u * a[1] - v * a[0] + p * a[4] - q * a[3])
-            - (-gx * ct * sf - gy * st))
-    # - D(nu) nu = D_coef (|nu| * nu)
-    for i in range(6):
-        for j in range(6):
-            if Dc[i, j] != 0.0:
-                f[i] += Dc[i, j] * abs(s[6 + j]) * s[6 + j]
-    for i in range(6):
-        acc = 0.0
-        for j in range(6):
-            acc += Minv[i, j] * f[j]
-        out[6 + i] = acc
+def _derivative(s, tau, M, Minv, d_i, d_j, d_v, g_par, work, out):  # pragma: no cover
+    """``out = f(s, tau)``, the continuous dynamics of the module docstring: eq. (12) of
+    `auvctl.dynamics.state_derivative` with the disturbance as the wave force, no current,
+    and ``d' = 0``. ``work`` (3, 6) is scratch."""
+    # the current is off: ``tau`` only stands in for its (unread) argument
+    dynamics.state_derivative(s[:12], tau, s[12:], M, Minv, d_i, d_j, d_v, g_par, tau, False,
+                              True, True, work, out[:12])
     for i in range(12, 18):
         out[i] = 0.0
 
 
-@_jit
-def _skew_into(A, r0, c0, a0, a1, a2, sign):  # pragma: no cover - compiled
+def _skew_into(A, r0, c0, a0, a1, a2, sign):  # pragma: no cover - also compiled
     """``A[r0:r0+3, c0:c0+3] += sign * S(a)``."""
     A[r0, c0 + 1] -= sign * a2
     A[r0, c0 + 2] += sign * a1
@@ -135,68 +94,16 @@ def _skew_into(A, r0, c0, a0, a1, a2, sign):  # pragma: no cover - compiled
     A[r0 + 2, c0 + 1] += sign * a0
 
 
-@_jit
-def _jacobian(s, M, Minv, Dc, gp, F):  # pragma: no cover - compiled
-    """``F = df/ds`` (18 x 18) of `_derivative` (independent of ``tau``)."""
-    F[:, :] = 0.0
-    phi, theta, psi = s[3], s[4], s[5]
+def _force_jacobian(s, M, Dc, g_par, trig, G):  # pragma: no cover - also compiled
+    """``G = d(tau + d - C(nu) nu - D(nu) nu - g(eta))/d(eta, nu)`` (6, 12), zeroed
+    first; ``trig`` of `auvctl.dynamics.trig` at ``s``."""
+    cf, sf, ct, st = trig[0], trig[1], trig[2], trig[3]
     u, v, w, p, q, r = s[6], s[7], s[8], s[9], s[10], s[11]
-    cf, sf = math.cos(phi), math.sin(phi)
-    ct, st = math.cos(theta), math.sin(theta)
-    cp, sp = math.cos(psi), math.sin(psi)
-    tt = st / ct
-    # d(J1 nu1)/d(phi, theta, psi)
-    F[0, 3] = (sp * sf + cp * st * cf) * v + (sp * cf - cp * sf * st) * w
-    F[1, 3] = (-cp * sf + cf * st * sp) * v + (-cp * cf - st * sp * sf) * w
-    F[2, 3] = ct * cf * v - ct * sf * w
-    F[0, 4] = -cp * st * u + cp * ct * sf * v + cp * cf * ct * w
-    F[1, 4] = -sp * st * u + sf * ct * sp * v + ct * sp * cf * w
-    F[2, 4] = -ct * u - st * sf * v - st * cf * w
-    F[0, 5] = -sp * ct * u + (-cp * cf - sp * st * sf) * v + (cp * sf - sp * cf * st) * w
-    F[1, 5] = cp * ct * u + (-sp * cf + sf * st * cp) * v + (sp * sf + st * cp * cf) * w
-    # d(J2 nu2)/d(phi, theta)
-    F[3, 3] = cf * tt * q - sf * tt * r
-    F[4, 3] = -sf * q - cf * r
-    F[5, 3] = (cf * q - sf * r) / ct
-    F[3, 4] = (sf * q + cf * r) / (ct * ct)
-    F[5, 4] = (sf * q + cf * r) * st / (ct * ct)
-    # d(eta')/d(nu) = J(eta)
-    F[0, 6], F[0, 7], F[0, 8] = cp * ct, -sp * cf + cp * st * sf, sp * sf + cp * cf * st
-    F[1, 6], F[1, 7], F[1, 8] = sp * ct, cp * cf + sf * st * sp, -cp * sf + st * sp * cf
-    F[2, 6], F[2, 7], F[2, 8] = -st, ct * sf, ct * cf
-    F[3, 9], F[3, 10], F[3, 11] = 1.0, sf * tt, cf * tt
-    F[4, 10], F[4, 11] = cf, -sf
-    F[5, 10], F[5, 11] = sf / ct, cf / ct
-    # G = d(f_force)/d(eta, nu), 6 x 12, then nu' rows = Minv G, d columns = Minv
-    G = np.zeros((6, 12))
-    W, B = gp[0], gp[1]
-    gx = gp[2] * W - gp[5] * B
-    gy = gp[3] * W - gp[6] * B
-    gz = gp[4] * W - gp[7] * B
-    dWB = W - B
-    # -dg/dphi, -dg/dtheta
-    G[1, 3] = dWB * ct * cf
-    G[2, 3] = -dWB * ct * sf
-    G[3, 3] = -(gy * ct * sf + gz * ct * cf)
-    G[4, 3] = gx * ct * sf
-    G[5, 3] = gx * ct * cf
-    G[0, 4] = -dWB * ct
-    G[1, 4] = -dWB * st * sf
-    G[2, 4] = -dWB * st * cf
-    G[3, 4] = -(gy * st * cf - gz * st * sf)
-    G[4, 4] = -(gz * ct - gx * st * cf)
-    G[5, 4] = -(gx * st * sf - gy * ct)
+    G[:, :] = 0.0
+    dynamics.restoring_jacobian(g_par, cf, sf, ct, st, G)
     # -d(C(nu) nu)/dnu = -(C(nu) + [[S(nu2), 0], [S(nu1), S(nu2)]] M)
-    a = np.empty(6)
-    for i in range(6):
-        acc = 0.0
-        for j in range(6):
-            acc += M[i, j] * s[6 + j]
-        a[i] = acc
-    Cn = np.zeros((6, 6))
-    _skew_into(Cn, 0, 3, a[0], a[1], a[2], -1.0)
-    _skew_into(Cn, 3, 0, a[0], a[1], a[2], -1.0)
-    _skew_into(Cn, 3, 3, a[3], a[4], a[5], -1.0)
+    Cn, Dn = np.empty((6, 6)), np.empty((6, 6))
+    dynamics.coriolis_damping(M, Dc, s[6:12], Cn, Dn)
     Sn = np.zeros((6, 6))
     _skew_into(Sn, 0, 0, p, q, r, 1.0)
     _skew_into(Sn, 3, 0, u, v, w, 1.0)
@@ -206,8 +113,26 @@ def _jacobian(s, M, Minv, Dc, gp, F):  # pragma: no cover - compiled
             acc = Cn[i, j]
             for m in range(6):
                 acc += Sn[i, m] * M[m, j]
-            # + d(D_coef (|nu| nu))/dnu = 2 D_coef |nu_j|
-            G[i, 6 + j] = -acc + 2.0 * Dc[i, j] * abs(s[6 + j])
+            # -d(D(nu) nu)/dnu = -2 D(nu)
+            G[i, 6 + j] = -acc - 2.0 * Dn[i, j]
+
+
+def _jacobian(s, M, Minv, Dc, g_par, F):  # pragma: no cover - also compiled
+    """``F = df/ds`` (18 x 18) of `_derivative` (independent of ``tau``)."""
+    F[:, :] = 0.0
+    tr = dynamics.trig(s[3], s[4], s[5])
+    cf, sf, ct, st, cp, sp = tr
+    # d(eta')/d(eta), then d(eta')/d(nu) = J(eta)
+    dynamics.kinematics_jacobian(s[6:12], cf, sf, ct, st, cp, sp, F)
+    R = dynamics.rotation(cf, sf, ct, st, cp, sp)
+    T = dynamics.euler_rate_matrix(cf, sf, ct, st / ct)
+    for i in range(3):
+        for j in range(3):
+            F[i, 6 + j] = R[3 * i + j]
+            F[3 + i, 9 + j] = T[3 * i + j]
+    # nu' rows = Minv G, d columns = Minv
+    G = np.empty((6, 12))
+    _force_jacobian(s, M, Dc, g_par, tr, G)
     for i in range(6):
         for j in range(12):
             acc = 0.0
@@ -218,40 +143,37 @@ def _jacobian(s, M, Minv, Dc, gp, F):  # pragma: no cover - compiled
             F[6 + i, 12 + j] = Minv[i, j]
 
 
-@_jit
-def _predict(s, P, tau, Ts, n, Q, M, Minv, Dc, gp):  # pragma: no cover - compiled
-    """Mean by ``n`` RK4 sub-steps, covariance by ``Phi P Phi^T + Q`` (module docstring)."""
+def _predict(s, P, tau, Ts, n, Q, M, Minv, Dc, d_i, d_j, d_v, g_par
+             ):  # pragma: no cover - also compiled
+    """Mean by ``n`` RK4 sub-steps (`auvctl.dynamics.rk4_interval` with the disturbance
+    held as the wave force: ``d`` stays), covariance by ``Phi P Phi^T + Q`` (module
+    docstring). ``s`` is overwritten."""
     h = Ts / n
-    k1, k2, k3, k4 = np.empty(18), np.empty(18), np.empty(18), np.empty(18)
-    tmp = np.empty(18)
     F = np.empty((18, 18))
     Phi = np.eye(18)
     eye = np.eye(18)
+    tw = np.empty((1, 6))
+    for i in range(6):
+        tw[0, i] = s[12 + i]
+    scratch = np.empty((6, 12))
+    work = np.empty((3, 6))
     for _ in range(n):
-        _jacobian(s, M, Minv, Dc, gp, F)
+        _jacobian(s, M, Minv, Dc, g_par, F)
         A = h * F
         A2 = A @ A
         A3 = A2 @ A
         T = eye + A + A2 / 2.0 + A3 / 6.0 + (A3 @ A) / 24.0
         Phi = T @ Phi
-        _derivative(s, tau, M, Minv, Dc, gp, k1)
-        for i in range(18):
-            tmp[i] = s[i] + 0.5 * h * k1[i]
-        _derivative(tmp, tau, M, Minv, Dc, gp, k2)
-        for i in range(18):
-            tmp[i] = s[i] + 0.5 * h * k2[i]
-        _derivative(tmp, tau, M, Minv, Dc, gp, k3)
-        for i in range(18):
-            tmp[i] = s[i] + h * k3[i]
-        _derivative(tmp, tau, M, Minv, Dc, gp, k4)
-        for i in range(18):
-            s[i] += (h / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+        # the current is off: ``tau`` only stands in for its (unread) argument
+        dynamics.rk4_interval(s, tau, h, 1, tw, M, Minv, d_i, d_j, d_v, g_par, tau, False,
+                              True, True, scratch, work)
+        for i in range(12):
+            s[i] = scratch[0, i]
     P_new = Phi @ P @ Phi.T + Q
     return s, 0.5 * (P_new + P_new.T)
 
 
-@_jit
-def _update(s, P, z, Rd):  # pragma: no cover - compiled
+def _update(s, P, z, Rd):  # pragma: no cover - also compiled
     """Joseph-form update with ``H = [I_12 0]``; angle innovations wrapped."""
     y = z - s[:12]
     for i in range(3, 6):
@@ -267,6 +189,25 @@ def _update(s, P, z, Rd):  # pragma: no cover - compiled
     KR = K * Rd  # K diag(R)
     P_new = IKH @ P @ IKH.T + KR @ K.T
     return s, 0.5 * (P_new + P_new.T)
+
+
+#: the kernels in CPython, in the order of `_compile`'s tuple
+_PYTHON = (_predict, _update, _derivative, _jacobian)
+
+
+def _compile() -> tuple:
+    """numba-compile the filter's kernels (cached by `auvctl.jit`'s rules)."""
+    return compile_kernels(_PYTHON)
+
+
+_kernels = LazyKernel("the compiled filter", ENV_VAR, _compile, "the numpy filter")
+
+
+def kernels() -> tuple:
+    """``(predict, update, derivative, jacobian)``: compiled, or the CPython functions when
+    numba is missing or failed, or ``AUVCTL_EKF=numpy``."""
+    compiled = _kernels.get()
+    return _PYTHON if compiled is None else compiled
 
 
 # --- the filter ---------------------------------------------------------------------------
@@ -325,10 +266,9 @@ class ExtendedKalmanFilter:
         self.Q = np.diag(process_std**2)
         self.R_diag = measurement_std**2
         self.P0_disturbance = initial_std_disturbance**2
-        self._M = np.ascontiguousarray(vehicle.M)
-        self._Minv = np.ascontiguousarray(vehicle.M_inv)
-        self._Dc = np.ascontiguousarray(vehicle.D_coef)
-        self._gp = restoring_parameters(vehicle)
+        self._M, self._Minv, self._d_i, self._d_j, self._d_v, self._g_par = \
+            vehicle.data.arrays
+        self._Dc = np.ascontiguousarray(vehicle.D_coef, dtype=float)
         self.state = np.zeros(N_STATES)
         self.covariance = np.zeros((N_STATES, N_STATES))
         self._started = False
@@ -364,14 +304,15 @@ class ExtendedKalmanFilter:
     def derivative(self, s: Array, tau: Array) -> Array:
         """The filter's continuous model ``f(s, tau)`` (18,) (for tests and diagnostics)."""
         out = np.empty(N_STATES)
-        _derivative(np.asarray(s, dtype=float), np.asarray(tau, dtype=float),
-                    self._M, self._Minv, self._Dc, self._gp, out)
+        kernels()[2](np.asarray(s, dtype=float), np.asarray(tau, dtype=float), self._M,
+                     self._Minv, self._d_i, self._d_j, self._d_v, self._g_par,
+                     np.empty((3, 6)), out)
         return out
 
     def jacobian(self, s: Array) -> Array:
         """``df/ds`` (18, 18) at ``s`` (for tests and diagnostics)."""
         F = np.empty((N_STATES, N_STATES))
-        _jacobian(np.asarray(s, dtype=float), self._M, self._Minv, self._Dc, self._gp, F)
+        kernels()[3](np.asarray(s, dtype=float), self._M, self._Minv, self._Dc, self._g_par, F)
         return F
 
     def start(self, z: Array) -> Array:
@@ -383,13 +324,14 @@ class ExtendedKalmanFilter:
 
     def predict(self, tau_prev: Array) -> None:
         """``s(k|k-1)``, ``P(k|k-1)`` from the last estimate with ``tau(k-1)`` held."""
-        self.state, self.covariance = _predict(
+        self.state, self.covariance = kernels()[0](
             self.state.copy(), self.covariance, np.asarray(tau_prev, dtype=float), self.Ts,
-            self.substeps, self.Q, self._M, self._Minv, self._Dc, self._gp)
+            self.substeps, self.Q, self._M, self._Minv, self._Dc, self._d_i, self._d_j,
+            self._d_v, self._g_par)
 
     def correct(self, z: Array) -> None:
         """Joseph-form measurement update with ``z(k)`` (12,)."""
-        self.state, self.covariance = _update(
+        self.state, self.covariance = kernels()[1](
             self.state, self.covariance, np.asarray(z, dtype=float), self.R_diag)
 
     def update(self, k: int, z: Array, tau_prev: Array) -> Array:

@@ -1,0 +1,301 @@
+"""The vehicle's equations of motion written once, as plain functions numba can compile.
+
+Every function here is in numba's nopython subset and is also plain Python: the compiled
+plant (`auvctl.plant_kernel`), the extended Kalman filter (`auvctl.estimator.ekf`) and the
+fast path's model kernel (`auvctl.controller.fast_kernel`) compile them through
+`auvctl.jit`, and the numpy path runs the same functions in CPython (on lists, which it
+indexes faster than arrays). The matrix forms of `auvctl.vehicle` (``M``,
+`auvctl.vehicle.coriolis_matrix_of`, ``Vehicle.damping``, ``Vehicle.restoring``) and of
+`auvctl.kinematics` stay the definition the tests hold these to.
+
+The model, eq. (12) (Fossen's notation, body frame forward-starboard-down, NED)::
+
+    eta' = J(eta) nu
+    M nu' + C(nu_r) nu_r + D(nu_r) nu_r + g(eta) = tau + tau_w,   nu_r = nu - [J1^T v_c; 0]
+
+with ``C(nu) = [[0, -S(a1)], [-S(a1), -S(a2)]]``, ``a = M nu``, ``D(nu) = -D_coef diag(|nu|)``
+and ``g(eta)`` the weight and buoyancy of `restoring_force`.
+
+Floating-point order: the compiled plant reproduces the numpy plant bit for bit, and the
+logs depend on it, so each sum and product is written in one order and kept (numba's
+default, ``fastmath`` off, neither fuses nor reassociates). Change the order and the logs
+change in their last bits.
+
+Arguments: ``M``, ``Minv`` (6, 6) are indexed ``M[i][j]`` (an array or nested lists); the
+damping is given as its non-zero entries ``d_i, d_j, d_v`` (row, column, ``D_coef[i, j]``),
+in the order they are added; ``g_par = [W - B, x_g W - x_b B, y_g W - y_b B, z_g W - z_b B]``
+(N, N m) is `restoring_parameters`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def restoring_parameters(W: float, B: float, r_g, r_b) -> list[float]:
+    """``g_par = [W - B, r_g W - r_b B]`` (N, N m, 4 numbers) of `restoring_force`.
+
+    Parameters
+    ----------
+    W, B : float
+        Weight and buoyancy, N.
+    r_g, r_b : (3,) sequences
+        Centres of gravity and buoyancy, m.
+    """
+    return [W - B, r_g[0] * W - r_b[0] * B, r_g[1] * W - r_b[1] * B, r_g[2] * W - r_b[2] * B]
+
+
+class VehicleData:
+    """A vehicle's numbers laid out for the functions of this module: arrays for compiled
+    code (`arrays`), Python lists for CPython (`python`).
+
+    Parameters
+    ----------
+    M, M_inv, D_coef : (6, 6) arrays
+        Mass matrix, its inverse, quadratic damping coefficients.
+    W, B : float
+        Weight and buoyancy, N.
+    r_g, r_b : (3,) sequences
+        Centres of gravity and buoyancy, m.
+
+    Attributes
+    ----------
+    arrays, python : tuple
+        ``(M, Minv, d_i, d_j, d_v, g_par)``: ``d_i, d_j, d_v`` the non-zero entries of
+        ``D_coef`` row by row (the order they are added in), ``g_par`` of
+        `restoring_parameters`.
+    """
+
+    def __init__(self, M, M_inv, D_coef, W: float, B: float, r_g, r_b) -> None:
+        g_par = restoring_parameters(W, B, r_g, r_b)
+        ent = [(i, j, float(D_coef[i, j])) for i in range(6) for j in range(6)
+               if D_coef[i, j] != 0]
+        d_i, d_j, d_v = [e[0] for e in ent], [e[1] for e in ent], [e[2] for e in ent]
+        self.python = (np.asarray(M).tolist(), np.asarray(M_inv).tolist(), d_i, d_j, d_v,
+                       g_par)
+        self.arrays = (np.ascontiguousarray(M, dtype=float),
+                       np.ascontiguousarray(M_inv, dtype=float),
+                       np.array(d_i, dtype=np.int64), np.array(d_j, dtype=np.int64),
+                       np.array(d_v, dtype=float), np.array(g_par))
+
+
+def trig(phi, theta, psi):  # pragma: no cover - also compiled
+    """``(cos phi, sin phi, cos theta, sin theta, cos psi, sin psi)``."""
+    return (math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta), math.cos(psi),
+            math.sin(psi))
+
+
+def rotation(cf, sf, ct, st, cp, sp):  # pragma: no cover - also compiled
+    """``J1(eta) = R_zyx`` row by row, 9 numbers (`auvctl.kinematics.rotation_zyx`)."""
+    return (cp * ct, -sp * cf + cp * st * sf, sp * sf + cp * cf * st,
+            sp * ct, cp * cf + sf * st * sp, -cp * sf + st * sp * cf,
+            -st, ct * sf, ct * cf)
+
+
+def euler_rate_matrix(cf, sf, ct, tt):  # pragma: no cover - also compiled
+    """``J2(eta) = T_zyx`` row by row, 9 numbers (`auvctl.kinematics.euler_rate_zyx`), with
+    ``tt = tan(theta)`` as the caller computes it (``st / ct`` or ``math.tan``, which may
+    differ in the last bit)."""
+    return (1.0, sf * tt, cf * tt,
+            0.0, cf, -sf,
+            0.0, sf / ct, cf / ct)
+
+
+def kinematics(nu, R, cf, sf, ct, st, out):  # pragma: no cover - also compiled
+    """``out[:6] = J(eta) nu`` (m/s, rad/s) with ``R`` of `rotation`."""
+    u, v, w, p, q, r = nu[0], nu[1], nu[2], nu[3], nu[4], nu[5]
+    out[0] = R[0] * u + R[1] * v + R[2] * w
+    out[1] = R[3] * u + R[4] * v + R[5] * w
+    out[2] = R[6] * u + R[7] * v + R[8] * w
+    tt = st / ct
+    out[3] = p + sf * tt * q + cf * tt * r
+    out[4] = cf * q - sf * r
+    out[5] = (sf * q + cf * r) / ct
+
+
+def relative_velocity(x, R, vc, use_current, nr):  # pragma: no cover - also compiled
+    """``nr = nu_r = nu - [J1^T v_c; 0]`` (6, m/s and rad/s) from the state ``x`` (12)."""
+    ur, vr, wr = x[6], x[7], x[8]
+    if use_current:
+        c0, c1, c2 = vc[0], vc[1], vc[2]
+        ur -= R[0] * c0 + R[3] * c1 + R[6] * c2
+        vr -= R[1] * c0 + R[4] * c1 + R[7] * c2
+        wr -= R[2] * c0 + R[5] * c1 + R[8] * c2
+    nr[0], nr[1], nr[2], nr[3], nr[4], nr[5] = ur, vr, wr, x[9], x[10], x[11]
+
+
+def mat_vec(A, b, out):  # pragma: no cover - also compiled
+    """``out = A b`` for a (6, 6) ``A``, each row summed left to right from 0."""
+    for i in range(6):
+        acc = 0.0
+        for j in range(6):
+            acc += A[i][j] * b[j]
+        out[i] = acc
+
+
+def coriolis_force(nu, a, f):  # pragma: no cover - also compiled
+    """``f -= C(nu) nu`` with ``a = M nu``: ``C(nu) nu = [nu2 x a1; nu1 x a1 + nu2 x a2]``."""
+    u, v, w, p, q, r = nu[0], nu[1], nu[2], nu[3], nu[4], nu[5]
+    f[0] -= q * a[2] - r * a[1]
+    f[1] -= r * a[0] - p * a[2]
+    f[2] -= p * a[1] - q * a[0]
+    f[3] -= v * a[2] - w * a[1] + q * a[5] - r * a[4]
+    f[4] -= w * a[0] - u * a[2] + r * a[3] - p * a[5]
+    f[5] -= u * a[1] - v * a[0] + p * a[4] - q * a[3]
+
+
+def coriolis_matrix(a, C):  # pragma: no cover - also compiled
+    """``C(nu)`` (6, 6) into ``C`` from ``a = M nu``: the blocks ``-S(a1)``, ``-S(a1)``,
+    ``-S(a2)`` written, the rest left as it is (zero it first)."""
+    for blk in range(3):  # (rows, columns, part of a) of the three -S(.) blocks
+        r0 = 0 if blk == 0 else 3
+        c0 = 0 if blk == 1 else 3
+        o = 3 if blk == 2 else 0
+        C[r0 + 0][c0 + 1] = a[o + 2]
+        C[r0 + 0][c0 + 2] = -a[o + 1]
+        C[r0 + 1][c0 + 0] = -a[o + 2]
+        C[r0 + 1][c0 + 2] = a[o + 0]
+        C[r0 + 2][c0 + 0] = a[o + 1]
+        C[r0 + 2][c0 + 1] = -a[o + 0]
+
+
+def coriolis_damping(M, Dc, nu, C, D):  # pragma: no cover - also compiled
+    """``C(nu)`` into ``C`` and ``D(nu)`` into ``D`` (6, 6 each; ``Dc`` is ``D_coef``)."""
+    a = np.empty(6)
+    mat_vec(M, nu, a)
+    for i in range(6):
+        for j in range(6):
+            C[i][j] = 0.0
+    coriolis_matrix(a, C)
+    damping_matrix(Dc, nu, D)
+
+
+def damping_force(nu, d_i, d_j, d_v, f):  # pragma: no cover - also compiled
+    """``f -= D(nu) nu``, i.e. ``f += D_coef (|nu| * nu)``, entry by entry."""
+    for e in range(len(d_i)):
+        n = nu[d_j[e]]
+        f[d_i[e]] += d_v[e] * (abs(n) * n)
+
+
+def damping_matrix(Dc, nu, D):  # pragma: no cover - also compiled
+    """``D(nu) = -D_coef diag(|nu|)`` (6, 6) into ``D``."""
+    for i in range(6):
+        for j in range(6):
+            D[i][j] = -Dc[i][j] * abs(nu[j])
+
+
+def restoring_force(g_par, cf, sf, ct, st, f):  # pragma: no cover - also compiled
+    """``f -= g(eta)`` (N, N m): `auvctl.vehicle.Vehicle.restoring` (Fossen's roll row)."""
+    WB, gx, gy, gz = g_par[0], g_par[1], g_par[2], g_par[3]
+    f[0] -= WB * st
+    f[1] -= -WB * ct * sf
+    f[2] -= -WB * ct * cf
+    f[3] -= -gy * ct * cf + gz * ct * sf
+    f[4] -= gz * st + gx * ct * cf
+    f[5] -= -gx * ct * sf - gy * st
+
+
+def restoring_jacobian(g_par, cf, sf, ct, st, G):  # pragma: no cover - also compiled
+    """``-dg/dphi`` and ``-dg/dtheta`` into columns 3 and 4 of ``G`` (6 rows; N, N m per rad)."""
+    dWB, gx, gy, gz = g_par[0], g_par[1], g_par[2], g_par[3]
+    G[1][3] = dWB * ct * cf
+    G[2][3] = -dWB * ct * sf
+    G[3][3] = -(gy * ct * sf + gz * ct * cf)
+    G[4][3] = gx * ct * sf
+    G[5][3] = gx * ct * cf
+    G[0][4] = -dWB * ct
+    G[1][4] = -dWB * st * sf
+    G[2][4] = -dWB * st * cf
+    G[3][4] = -(gy * st * cf - gz * st * sf)
+    G[4][4] = -(gz * ct - gx * st * cf)
+    G[5][4] = -(gx * st * sf - gy * ct)
+
+
+def kinematics_jacobian(nu, cf, sf, ct, st, cp, sp, F):  # pragma: no cover - also compiled
+    """``d(J(eta) nu)/d(phi, theta, psi)`` into rows 0-5, columns 3-5 of ``F`` (the
+    others of those columns are not written)."""
+    u, v, w, q, r = nu[0], nu[1], nu[2], nu[4], nu[5]
+    tt = st / ct
+    F[0][3] = (sp * sf + cp * st * cf) * v + (sp * cf - cp * sf * st) * w
+    F[1][3] = (-cp * sf + cf * st * sp) * v + (-cp * cf - st * sp * sf) * w
+    F[2][3] = ct * cf * v - ct * sf * w
+    F[0][4] = -cp * st * u + cp * ct * sf * v + cp * cf * ct * w
+    F[1][4] = -sp * st * u + sf * ct * sp * v + ct * sp * cf * w
+    F[2][4] = -ct * u - st * sf * v - st * cf * w
+    F[0][5] = -sp * ct * u + (-cp * cf - sp * st * sf) * v + (cp * sf - sp * cf * st) * w
+    F[1][5] = cp * ct * u + (-sp * cf + sf * st * cp) * v + (sp * sf + st * cp * cf) * w
+    F[3][3] = cf * tt * q - sf * tt * r
+    F[4][3] = -sf * q - cf * r
+    F[5][3] = (cf * q - sf * r) / ct
+    F[3][4] = (sf * q + cf * r) / (ct * ct)
+    F[5][4] = (sf * q + cf * r) * st / (ct * ct)
+
+
+def state_derivative(x, tau, tw, M, Minv, d_i, d_j, d_v, g_par, vc, use_current, restoring,
+                     damping, work, out):  # pragma: no cover - also compiled
+    """``out = x'`` (12) of eq. (12) (`auvctl.vehicle.Vehicle.state_derivative`).
+
+    Parameters
+    ----------
+    x : (12,) state ``[eta; nu]`` (m, rad, m/s, rad/s)
+    tau, tw : (6,) input and wave force (N, N m)
+    M, Minv, d_i, d_j, d_v, g_par : the model (module docstring)
+    vc : (3,) earth-frame current (m/s), used when ``use_current``
+    restoring, damping : bool, switch ``g(eta)``, ``D(nu)``
+    work : (3, 6) scratch: ``nu_r``, ``M nu_r``, the forces
+    out : (12,) written
+    """
+    cf, sf, ct, st, cp, sp = trig(x[3], x[4], x[5])
+    R = rotation(cf, sf, ct, st, cp, sp)
+    nr, a, f = work[0], work[1], work[2]
+    relative_velocity(x, R, vc, use_current, nr)
+    mat_vec(M, nr, a)
+    for i in range(6):
+        f[i] = tau[i]
+    coriolis_force(nr, a, f)
+    if damping:
+        damping_force(nr, d_i, d_j, d_v, f)
+    if restoring:
+        restoring_force(g_par, cf, sf, ct, st, f)
+    for i in range(6):
+        f[i] += tw[i]
+    kinematics(x[6:], R, cf, sf, ct, st, out)
+    for i in range(6):
+        acc = 0.0
+        for j in range(6):
+            acc += Minv[i][j] * f[j]
+        out[6 + i] = acc
+
+
+def rk4_interval(x0, tau, h, substeps, tw, M, Minv, d_i, d_j, d_v, g_par, vc, use_current,
+                 restoring, damping, scratch, work):  # pragma: no cover - also compiled
+    """Classical RK4 of `state_derivative` over ``substeps`` steps ``h`` (s), ``tau`` held
+    and ``tw[s]`` (N, N m) on sub-step ``s``; the state after them is left in ``scratch[0]``.
+
+    The arithmetic of ``x + (h/2) k1 ... x + (h/6)(k1 + 2 k2 + 2 k3 + k4)`` element by
+    element, as numpy's vector operations do it. ``scratch`` (6, 12): the state, ``k1..k4``
+    and the stage's state; ``work`` (3, 6): `state_derivative`'s.
+    """
+    x, k1, k2, k3, k4, xs = (scratch[0], scratch[1], scratch[2], scratch[3], scratch[4],
+                             scratch[5])
+    for i in range(12):
+        x[i] = x0[i]
+    half = 0.5 * h
+    sixth = h / 6.0
+    for s in range(substeps):
+        args = (tau, tw[s], M, Minv, d_i, d_j, d_v, g_par, vc, use_current, restoring,
+                damping, work)
+        state_derivative(x, *args, k1)
+        for i in range(12):
+            xs[i] = x[i] + half * k1[i]
+        state_derivative(xs, *args, k2)
+        for i in range(12):
+            xs[i] = x[i] + half * k2[i]
+        state_derivative(xs, *args, k3)
+        for i in range(12):
+            xs[i] = x[i] + h * k3[i]
+        state_derivative(xs, *args, k4)
+        for i in range(12):
+            x[i] = x[i] + sixth * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
