@@ -1,0 +1,186 @@
+"""The equations of `auvctl.dynamics` against the matrix forms of `auvctl.vehicle` and
+`auvctl.kinematics` (their definition), in CPython and compiled in each consumer: the
+plant's interval, the filter's derivative and Jacobian, the fast path's LPV model."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from auvctl import dynamics
+from auvctl.controller.lpv import AD_SIGMA_MIN, lpv_model
+from auvctl.kinematics import euler_rate_zyx, kinematics_matrix, rotation_zyx
+from auvctl.vehicle import coriolis_matrix_of
+
+TOL = 1e-12
+
+
+def states(seed: int, n: int = 8):
+    """Random states ``x = [eta; nu]`` (m, rad, m/s, rad/s), pitch within +-1.2 rad."""
+    rng = np.random.default_rng(seed)
+    for _ in range(n):
+        eta = np.concatenate((rng.normal(0, 5, 3), rng.uniform(-math.pi, math.pi, 3)))
+        eta[4] *= 0.4
+        yield np.concatenate((eta, rng.normal(0, 0.8, 6)))
+
+
+def close(got, want, rel=TOL):
+    """Equal to ``rel`` of the reference's largest entry (1 at least)."""
+    want = np.asarray(want, dtype=float)
+    np.testing.assert_allclose(got, want, rtol=0, atol=rel * max(1.0, np.abs(want).max()))
+
+
+def pieces(vehicle, x):
+    """The pieces of eq. (12) at ``x`` from `auvctl.dynamics`, in CPython."""
+    M, _, d_i, d_j, d_v, g_par = vehicle.data.python
+    cf, sf, ct, st, cp, sp = dynamics.trig(x[3], x[4], x[5])
+    nu = x[6:].tolist()
+    a = [0.0] * 6
+    dynamics.mat_vec(M, nu, a)
+    C = np.zeros((6, 6))
+    dynamics.coriolis_matrix(a, C)
+    D = np.empty((6, 6))
+    dynamics.damping_matrix(vehicle.D_coef, nu, D)
+    fc, fd, fg = np.zeros(6), np.zeros(6), np.zeros(6)
+    dynamics.coriolis_force(nu, a, fc)
+    dynamics.damping_force(nu, d_i, d_j, d_v, fd)
+    dynamics.restoring_force(g_par, cf, sf, ct, st, fg)
+    J = np.zeros(6)
+    dynamics.kinematics(nu, dynamics.rotation(cf, sf, ct, st, cp, sp), cf, sf, ct, st, J)
+    return {"C": C, "D": D, "-C nu": fc, "-D nu": fd, "-g": fg, "J nu": J,
+            "J1": np.reshape(dynamics.rotation(cf, sf, ct, st, cp, sp), (3, 3)),
+            "J2": np.reshape(dynamics.euler_rate_matrix(cf, sf, ct, math.tan(x[4])), (3, 3))}
+
+
+def test_each_piece_is_its_matrix_form(vehicle):
+    for x in states(0):
+        eta, nu = x[:6], x[6:]
+        got = pieces(vehicle, x)
+        close(got["C"], coriolis_matrix_of(vehicle.M, nu))
+        close(got["D"], vehicle.damping(nu))
+        close(got["-C nu"], -vehicle.coriolis(nu) @ nu)
+        close(got["-D nu"], -vehicle.damping(nu) @ nu)
+        close(got["-g"], -vehicle.restoring(eta))
+        close(got["J nu"], kinematics_matrix(eta) @ nu)
+        close(got["J1"], rotation_zyx(*eta[3:]))
+        close(got["J2"], euler_rate_zyx(*eta[3:5]))
+
+
+def central_difference(fun, x, eps=1e-6):
+    cols = []
+    for j in range(len(x)):
+        e = np.zeros(len(x))
+        e[j] = eps
+        cols.append((fun(x + e) - fun(x - e)) / (2 * eps))
+    return np.array(cols).T
+
+
+def test_the_jacobian_pieces_are_derivatives_of_g_and_J(vehicle):
+    g_par = vehicle.data.python[5]
+    for x in states(1, 4):
+        cf, sf, ct, st, cp, sp = dynamics.trig(x[3], x[4], x[5])
+        G = np.zeros((6, 6))
+        dynamics.restoring_jacobian(g_par, cf, sf, ct, st, G)
+        dg = central_difference(vehicle.restoring, x[:6])
+        close(G[:, 3:5], -dg[:, 3:5], 1e-8)
+        F = np.zeros((6, 6))
+        dynamics.kinematics_jacobian(x[6:], cf, sf, ct, st, cp, sp, F)
+        dJ = central_difference(lambda eta, nu=x[6:]: kinematics_matrix(eta) @ nu, x[:6])
+        close(F[:, 3:], dJ[:, 3:], 1e-8)
+
+
+def test_restoring_parameters_are_the_moment_arms_of_weight_and_buoyancy(vehicle):
+    # at rest the heave row of g(eta) is B - W and the pitch row x_g W - x_b B
+    rb = vehicle.spec.rigid_body
+    g_par = dynamics.restoring_parameters(rb.W, rb.B, rb.r_g, rb.r_b)
+    assert g_par == [rb.W - rb.B, *(rb.r_g[i] * rb.W - rb.r_b[i] * rb.B for i in range(3))]
+    g = vehicle.restoring(np.zeros(6))
+    assert g[2] == -(rb.W - rb.B) and g[4] == g_par[1]
+
+
+# --- compiled, in each consumer ----------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def ekf_kernels():
+    pytest.importorskip("numba")
+    from auvctl.estimator import ekf
+
+    ks = ekf._kernels.get()
+    if ks is None:
+        pytest.skip("the compiled filter is switched off")
+    return ks
+
+
+def test_the_plants_interval_is_rk4_of_the_matrix_form(vehicle):
+    # one interval of the compiled kernel against RK4 written with the matrix forms
+    pytest.importorskip("numba")
+    from auvctl.plant_kernel import advance, interval_kernel
+
+    kernel = interval_kernel()
+    assert kernel is not None
+    rng = np.random.default_rng(2)
+    for x in states(2, 4):
+        tau, tw = rng.normal(0, 100, 6), rng.normal(0, 5, (10, 6))
+        vc = rng.normal(0, 0.3, 3)
+
+        def f(x, s, tau=tau, tw=tw, vc=vc):
+            eta, nu = x[:6], x[6:]
+            nu_r = nu - np.concatenate((rotation_zyx(*eta[3:]).T @ vc, np.zeros(3)))
+            rhs = (tau + tw[s] - (vehicle.coriolis(nu_r) + vehicle.damping(nu_r)) @ nu_r
+                   - vehicle.restoring(eta))
+            return np.concatenate((kinematics_matrix(eta) @ nu, vehicle.M_inv @ rhs))
+
+        y, h = x.copy(), 0.01
+        for s in range(10):
+            k1 = f(y, s)
+            k2 = f(y + h / 2 * k1, s)
+            k3 = f(y + h / 2 * k2, s)
+            k4 = f(y + h * k3, s)
+            y = y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        got = advance(kernel, vehicle.data, x, tau, h, tw, vc, True, True)
+        close(got, y)
+        # and the CPython run of the same function gives the same bits
+        np.testing.assert_array_equal(advance(None, vehicle.data, x, tau, h, tw, vc, True,
+                                              True), got)
+
+
+def test_the_filters_compiled_derivative_and_jacobian(vehicle, ekf_kernels):
+    from auvctl.estimator import ekf
+
+    _, _, derivative, jacobian = ekf_kernels
+    M, Minv, d_i, d_j, d_v, g_par = vehicle.data.arrays
+    rng = np.random.default_rng(3)
+    for x in states(3, 4):
+        s = np.concatenate((x, rng.normal(0, 50, 6)))
+        tau = rng.normal(0, 100, 6)
+        out = np.empty(18)
+        derivative(s, tau, M, Minv, d_i, d_j, d_v, g_par, np.empty((3, 6)), out)
+        # the disturbance is a force as the waves are: the plant's model, to the bit
+        np.testing.assert_array_equal(out[:12], vehicle.state_derivative(x, tau, s[12:]))
+        F = np.empty((18, 18))
+        jacobian(s, M, Minv, np.ascontiguousarray(vehicle.D_coef), g_par, F)
+        F_py = np.empty((18, 18))
+        ekf._jacobian(s, M, Minv, np.ascontiguousarray(vehicle.D_coef), g_par, F_py)
+        close(F, F_py)
+        fd = central_difference(
+            lambda z, tau=tau: vehicle.state_derivative(z[:12], tau, z[12:]), s)
+        close(F[:12], fd, 1e-6)
+
+
+def test_the_fast_paths_lpv_model_is_lpv_model(vehicle):
+    fk = pytest.importorskip("auvctl.controller.fast_kernel")
+    pytest.importorskip("numba")
+    ks = fk.kernels()
+    if ks is None:
+        pytest.skip("the compiled kernels are switched off")
+    Ts = 0.1
+    for x in states(4):
+        want = lpv_model(vehicle, x, Ts)
+        got, far = fk.frozen_model(ks[5], vehicle, x, Ts, Ts * vehicle.M_inv)
+        for name in ("TsJ1", "TsJ2", "Ad"):
+            close(getattr(got, name), getattr(want, name))
+        sigma = np.linalg.svd(want.Ad, compute_uv=False)[-1]
+        assert far == (sigma > AD_SIGMA_MIN) or abs(sigma - AD_SIGMA_MIN) < 1e-9
