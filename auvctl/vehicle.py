@@ -2,8 +2,9 @@
 
 The numbers live in a TOML data file (``auvctl/data/naminow_d.toml`` for the Naminow-D);
 another vehicle is another file. `load_vehicle` validates it and returns a `Vehicle` whose
-methods give ``M``, ``C(nu)``, ``D(nu)``, ``g(eta)``, ``J(eta)`` and the plant's state
-derivative of eq. (12).
+methods give ``M``, ``C(nu)``, ``D(nu)``, ``g(eta)``, ``J(eta)`` in matrix form (the
+definition the compiled code is tested against) and the plant's state derivative of
+eq. (12) (the scalar equations of `auvctl.dynamics`, run on Python floats).
 """
 
 from __future__ import annotations
@@ -181,6 +182,8 @@ class Vehicle:
     M_inv : (6, 6) array
     D_coef : (6, 6) array
         Quadratic damping coefficients (negative numbers, Fossen's sign).
+    data : VehicleData
+        The same numbers laid out for `auvctl.dynamics` (arrays and Python lists).
     """
 
     name: str
