@@ -233,9 +233,46 @@ def kinematics_jacobian(nu, cf, sf, ct, st, cp, sp, F):  # pragma: no cover - al
     F[5][4] = (sf * q + cf * r) * st / (ct * ct)
 
 
+def forces(nu, a, tau, tw, d_i, d_j, d_v, g_par, cf, sf, ct, st, restoring, damping, f
+           ):  # pragma: no cover - also compiled
+    """``f = tau - C(nu) nu - D(nu) nu - g(eta) + tw`` (N, N m), summed in this order, with
+    ``a = M nu`` and the trigonometry of `trig`: the plant's forces."""
+    for i in range(6):
+        f[i] = tau[i]
+    coriolis_force(nu, a, f)
+    if damping:
+        damping_force(nu, d_i, d_j, d_v, f)
+    if restoring:
+        restoring_force(g_par, cf, sf, ct, st, f)
+    for i in range(6):
+        f[i] += tw[i]
+
+
+def filter_forces(nu, a, tau, d, d_i, d_j, d_v, g_par, cf, sf, ct, st, restoring, damping, f
+                  ):  # pragma: no cover - also compiled
+    """The forces of `forces` with the disturbance ``d`` as ``tw``, rounded as the
+    extended Kalman filter has always summed them (its logs depend on it):
+    ``f = (tau + d) - C(nu) nu - g(eta) - D(nu) nu``, ``D(nu) nu`` entry by entry as the
+    matrix product, ``D(nu)_ij nu_j`` with ``D(nu)_ij = -D_coef_ij |nu_j|``.
+
+    `auvctl.estimator.ekf` binds it in place of `forces` (`auvctl.jit.rebound`). A change to
+    the model is made in both.
+    """
+    for i in range(6):
+        f[i] = tau[i] + d[i]
+    coriolis_force(nu, a, f)
+    if restoring:
+        restoring_force(g_par, cf, sf, ct, st, f)
+    if damping:
+        for e in range(len(d_i)):
+            n = nu[d_j[e]]
+            f[d_i[e]] -= -d_v[e] * abs(n) * n
+
+
 def state_derivative(x, tau, tw, M, Minv, d_i, d_j, d_v, g_par, vc, use_current, restoring,
                      damping, work, out):  # pragma: no cover - also compiled
-    """``out = x'`` (12) of eq. (12) (`auvctl.vehicle.Vehicle.state_derivative`).
+    """``out = x'`` (12) of eq. (12) (`auvctl.vehicle.Vehicle.state_derivative`), the
+    forces of `forces`.
 
     Parameters
     ----------
@@ -252,15 +289,7 @@ def state_derivative(x, tau, tw, M, Minv, d_i, d_j, d_v, g_par, vc, use_current,
     nr, a, f = work[0], work[1], work[2]
     relative_velocity(x, R, vc, use_current, nr)
     mat_vec(M, nr, a)
-    for i in range(6):
-        f[i] = tau[i]
-    coriolis_force(nr, a, f)
-    if damping:
-        damping_force(nr, d_i, d_j, d_v, f)
-    if restoring:
-        restoring_force(g_par, cf, sf, ct, st, f)
-    for i in range(6):
-        f[i] += tw[i]
+    forces(nr, a, tau, tw, d_i, d_j, d_v, g_par, cf, sf, ct, st, restoring, damping, f)
     kinematics(x[6:], R, cf, sf, ct, st, out)
     for i in range(6):
         acc = 0.0

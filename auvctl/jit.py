@@ -99,6 +99,17 @@ def _bound(f: types.FunctionType, compiled: dict[int, Any], package: str
     return out
 
 
+def rebound(f: types.FunctionType, name: str, **callees: types.FunctionType
+            ) -> types.FunctionType:
+    """A copy of ``f`` named ``name`` whose global names ``callees`` are bound to other
+    functions (the same code calling another callee), in CPython and for
+    `compile_kernels` (which compiles the new callees with it). The name keeps numba's
+    cache of the copy apart from the original's."""
+    out = types.FunctionType(f.__code__, dict(f.__globals__, **callees), name, f.__defaults__)
+    out.__qualname__, out.__module__ = name, f.__module__
+    return out
+
+
 def source_hash(functions: Sequence[types.FunctionType]) -> str:
     """A hash (16 hex digits) of the contents of the files that define ``functions``."""
     digest = hashlib.sha256()

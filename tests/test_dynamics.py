@@ -54,6 +54,22 @@ def pieces(vehicle, x):
             "J2": np.reshape(dynamics.euler_rate_matrix(cf, sf, ct, math.tan(x[4])), (3, 3))}
 
 
+def test_the_filters_forces_are_the_plants_to_rounding(vehicle):
+    M, _, d_i, d_j, d_v, g_par = vehicle.data.python
+    rng = np.random.default_rng(5)
+    for x in states(5):
+        cf, sf, ct, st, _, _ = dynamics.trig(x[3], x[4], x[5])
+        nu, tau, d = x[6:].tolist(), rng.normal(0, 100, 6), rng.normal(0, 50, 6)
+        a = [0.0] * 6
+        dynamics.mat_vec(M, nu, a)
+        f, g = np.empty(6), np.empty(6)
+        for switches in ((True, True), (True, False), (False, True)):
+            dynamics.forces(nu, a, tau, d, d_i, d_j, d_v, g_par, cf, sf, ct, st, *switches, f)
+            dynamics.filter_forces(nu, a, tau, d, d_i, d_j, d_v, g_par, cf, sf, ct, st,
+                                   *switches, g)
+            close(g, f)
+
+
 def test_each_piece_is_its_matrix_form(vehicle):
     for x in states(0):
         eta, nu = x[:6], x[6:]
@@ -158,8 +174,10 @@ def test_the_filters_compiled_derivative_and_jacobian(vehicle, ekf_kernels):
         tau = rng.normal(0, 100, 6)
         out = np.empty(18)
         derivative(s, tau, M, Minv, d_i, d_j, d_v, g_par, np.empty((3, 6)), out)
-        # the disturbance is a force as the waves are: the plant's model, to the bit
-        np.testing.assert_array_equal(out[:12], vehicle.state_derivative(x, tau, s[12:]))
+        # the disturbance is a force as the waves are: the plant's model, summed in the
+        # filter's order (`filter_forces`), so to rounding
+        close(out[:12], vehicle.state_derivative(x, tau, s[12:]))
+        np.testing.assert_array_equal(out[12:], 0.0)
         F = np.empty((18, 18))
         jacobian(s, M, Minv, np.ascontiguousarray(vehicle.D_coef), g_par, F)
         F_py = np.empty((18, 18))

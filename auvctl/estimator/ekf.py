@@ -34,7 +34,8 @@ Discretisation, per control step ``Ts`` with ``n = substeps`` sub-steps ``h = Ts
 At ``k = 0`` the filter starts from ``s = [z(0); 0]``, ``P = diag(R, initial_std_disturbance^2)``.
 
 The per-step arithmetic is plain functions on the equations of `auvctl.dynamics` (the
-plant's: the filter's mean is the plant's RK4 with the disturbance as its wave force),
+plant's RK4 of eq. (12) with the disturbance as its wave force, the forces summed in the
+filter's order, `auvctl.dynamics.filter_forces`),
 compiled with numba on first use by `auvctl.jit`'s rules; without numba, or with
 ``AUVCTL_EKF=numpy``, the same functions run in CPython. The tests hold the derivative
 and the Jacobian to `auvctl.vehicle.Vehicle.state_derivative`.
@@ -53,7 +54,7 @@ from auvctl.estimator.settings import (
     EXACT_SENSOR_STD_NU,
     EstimatorSettings,
 )
-from auvctl.jit import LazyKernel, compile_kernels
+from auvctl.jit import LazyKernel, compile_kernels, rebound
 from auvctl.kinematics import Array, wrap_angle
 from auvctl.vehicle import Vehicle
 
@@ -73,13 +74,20 @@ ENV_VAR = "AUVCTL_EKF"
 # CPython when numba is missing or failed, or ``AUVCTL_EKF=numpy``.
 
 
+#: eq. (12) and its RK4 with the filter's rounding of the forces (`auvctl.dynamics.filter_forces`)
+_state_derivative = rebound(dynamics.state_derivative, "filter_state_derivative",
+                            forces=dynamics.filter_forces)
+_rk4_interval = rebound(dynamics.rk4_interval, "filter_rk4_interval",
+                        state_derivative=_state_derivative)
+
+
 def _derivative(s, tau, M, Minv, d_i, d_j, d_v, g_par, work, out):  # pragma: no cover
-    """``out = f(s, tau)``, the continuous dynamics of the module docstring: eq. (12) of
-    `auvctl.dynamics.state_derivative` with the disturbance as the wave force, no current,
-    and ``d' = 0``. ``work`` (3, 6) is scratch."""
+    """``out = f(s, tau)``, the continuous dynamics of the module docstring: eq. (12) with
+    the disturbance as the wave force, no current, and ``d' = 0``. ``work`` (3, 6) is
+    scratch."""
     # the current is off: ``tau`` only stands in for its (unread) argument
-    dynamics.state_derivative(s[:12], tau, s[12:], M, Minv, d_i, d_j, d_v, g_par, tau, False,
-                              True, True, work, out[:12])
+    _state_derivative(s[:12], tau, s[12:], M, Minv, d_i, d_j, d_v, g_par, tau, False, True,
+                      True, work, out[:12])
     for i in range(12, 18):
         out[i] = 0.0
 
@@ -145,8 +153,8 @@ def _jacobian(s, M, Minv, Dc, g_par, F):  # pragma: no cover - also compiled
 
 def _predict(s, P, tau, Ts, n, Q, M, Minv, Dc, d_i, d_j, d_v, g_par
              ):  # pragma: no cover - also compiled
-    """Mean by ``n`` RK4 sub-steps (`auvctl.dynamics.rk4_interval` with the disturbance
-    held as the wave force: ``d`` stays), covariance by ``Phi P Phi^T + Q`` (module
+    """Mean by ``n`` RK4 sub-steps (`auvctl.dynamics.rk4_interval`, the disturbance held
+    as the wave force: ``d`` stays), covariance by ``Phi P Phi^T + Q`` (module
     docstring). ``s`` is overwritten."""
     h = Ts / n
     F = np.empty((18, 18))
@@ -165,8 +173,8 @@ def _predict(s, P, tau, Ts, n, Q, M, Minv, Dc, d_i, d_j, d_v, g_par
         T = eye + A + A2 / 2.0 + A3 / 6.0 + (A3 @ A) / 24.0
         Phi = T @ Phi
         # the current is off: ``tau`` only stands in for its (unread) argument
-        dynamics.rk4_interval(s, tau, h, 1, tw, M, Minv, d_i, d_j, d_v, g_par, tau, False,
-                              True, True, scratch, work)
+        _rk4_interval(s, tau, h, 1, tw, M, Minv, d_i, d_j, d_v, g_par, tau, False, True,
+                      True, scratch, work)
         for i in range(12):
             s[i] = scratch[0, i]
     P_new = Phi @ P @ Phi.T + Q
