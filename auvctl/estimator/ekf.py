@@ -35,10 +35,10 @@ At ``k = 0`` the filter starts from ``s = [z(0); 0]``, ``P = diag(R, initial_std
 
 The per-step arithmetic is plain functions on the equations of `auvctl.dynamics` (the
 plant's RK4 of eq. (12) with the disturbance as its wave force, the forces summed in the
-filter's order, `auvctl.dynamics.filter_forces`),
-compiled with numba on first use by `auvctl.jit`'s rules; without numba, or with
-``AUVCTL_EKF=numpy``, the same functions run in CPython. The tests hold the derivative
-and the Jacobian to `auvctl.vehicle.Vehicle.state_derivative`.
+filter's order, `auvctl.dynamics.filter_forces`), compiled with numba on first use by
+`auvctl.jit`'s rules; without numba, or with ``AUVCTL_EKF=numpy``, the same functions run
+in CPython (some 30 ms per step against well under 1 ms compiled). The tests hold the
+derivative and the Jacobian to `auvctl.vehicle.Vehicle.state_derivative`.
 """
 
 from __future__ import annotations
@@ -74,7 +74,7 @@ ENV_VAR = "AUVCTL_EKF"
 # CPython when numba is missing or failed, or ``AUVCTL_EKF=numpy``.
 
 
-#: eq. (12) and its RK4 with the filter's rounding of the forces (`auvctl.dynamics.filter_forces`)
+#: eq. (12) and its RK4 with the filter's rounding of the forces (`dynamics.filter_forces`)
 _state_derivative = rebound(dynamics.state_derivative, "filter_state_derivative",
                             forces=dynamics.filter_forces)
 _rk4_interval = rebound(dynamics.rk4_interval, "filter_rk4_interval",
