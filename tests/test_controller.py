@@ -19,7 +19,12 @@ from auvctl.controller.velocity_form import (
     ReachableReferenceProblem,
     VelocityMPCProblem,
 )
-from auvctl.controller.velocity_mpc import MPCWeights, VelocityFormMPC, select_Q
+from auvctl.controller.velocity_mpc import (
+    MPCWeights,
+    VelocityFormMPC,
+    VelocityMPCOptions,
+    select_Q,
+)
 from auvctl.reference import Docking, Reference, Spiral
 
 TS, N, NU = 0.1, 20, 5
@@ -200,7 +205,8 @@ def case1_reference() -> Reference:
 
 def make_controller(vehicle, solve=None, reference=None, **kw) -> VelocityFormMPC:
     return VelocityFormMPC(vehicle, reference or case1_reference(), TS, N, NU,
-                           MPCWeights(Q1, Q2, R, np.eye(6)), limits(), solve, **kw)
+                           MPCWeights(Q1, Q2, R, np.eye(6)), limits(), solve,
+                           VelocityMPCOptions(**kw))
 
 
 def test_controller_uses_Q1_while_the_reference_moves_and_Q2_once_docked(vehicle):
@@ -224,7 +230,8 @@ def test_no_problem_is_recompiled_during_a_run(vehicle, monkeypatch, formulation
 
     ctrl = VelocityFormMPC(vehicle, case1_reference(), TS, N, NU,
                            MPCWeights(Q1, Q2, R, np.eye(6)), limits(box=1),
-                           formulation=formulation, skip_governor=skip)
+                           options=VelocityMPCOptions(formulation=formulation,
+                                                      skip_governor=skip))
     ref = ctrl.reference
     compiled: dict[int, int] = {}
     real = problem_module.Problem._construct_chain
@@ -336,12 +343,13 @@ def test_the_governor_is_not_skipped_for_a_target_outside_the_workspace(vehicle)
 
     line = Waypoints(np.array([[15.9, 24.9, 0.0], [17.0, 26.0, 0.0]]), 0.25)
     ctrl = VelocityFormMPC(vehicle, Reference(line, TS), TS, N, NU,
-                           MPCWeights(Q1, Q2, R, np.eye(6)), limits(box=1), skip_governor=True)
+                           MPCWeights(Q1, Q2, R, np.eye(6)), limits(box=1),
+                           options=VelocityMPCOptions(skip_governor=True))
     x = np.r_[15.9, 24.9, 0.0, 0.0, 0.0, 0.0, np.zeros(6)]
     tau = np.zeros(6)
     reference = VelocityFormMPC(vehicle, Reference(line, TS), TS, N, NU,
                                 MPCWeights(Q1, Q2, R, np.eye(6)), limits(box=1),
-                                skip_governor=False)
+                                options=VelocityMPCOptions(skip_governor=False))
     skipped = 0
     for k in range(15):
         out = ctrl.step(k, k * TS, x, x, tau)
@@ -570,7 +578,7 @@ def test_a_vehicle_outside_the_workspace_gets_a_reference_toward_it(vehicle, for
     the hard governor without a box)."""
     ctrl = VelocityFormMPC(vehicle, ConstantReference(np.zeros(6)), TS, N, NU,
                            MPCWeights(Q1, Q2, R, np.eye(6)), limits(box=1),
-                           formulation=formulation)
+                           options=VelocityMPCOptions(formulation=formulation))
     x = np.r_[20.0, 3.0, 0.0, 0.0, 0.0, 0.0, np.zeros(6)]
     out = ctrl.step(0, 0.0, x, x, np.zeros(6))
     gov = out.solves["governor"]

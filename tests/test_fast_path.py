@@ -19,6 +19,7 @@ from auvctl.controller.condensed import (
     CondensedPrediction,
 )
 from auvctl.controller.direct import DirectDAQP
+from auvctl.controller.formulation import solve_args
 from auvctl.controller.lpv import lpv_model
 from auvctl.controller.solve import CvxpySolve
 from auvctl.controller.velocity_mpc import KERNELS_AFTER
@@ -89,7 +90,7 @@ def test_a_shared_prediction_gives_the_governor_the_same_problem():
         tau_prev = 0.3 * limits.tau_max
         for g in (own, shared):
             g.update(model, x, xp, tau_prev, y_d)
-            assert solve(g.problem, g.variables).status == 0
+            assert solve(g.qp).status == 0
         # the same answer to DAQP's tolerance on this ill-conditioned Hessian (rank 6 plus
         # 1e-6); a lost tightening would move the plan by ~1 % of tau_max
         np.testing.assert_allclose(shared.reference(), own.reference(), atol=1e-5)
@@ -133,7 +134,7 @@ def test_warm_started_daqp_on_two_sided_rows_gives_the_cvxpy_answer(logs):
         u = {}
         for name, m in mpcs.items():
             m.update(model, x, xp, tau_prev, r_all[k], use_Q2=False)
-            rec = solvers[name](m.problem, m.variables)
+            rec = solvers[name](*solve_args(solvers[name], m))
             assert rec.status in (0, 1), (name, k, rec)
             u[name] = m.plan()
             if name in iterations:
@@ -332,7 +333,7 @@ def test_compiled_prediction_and_rollout_match_the_numpy_reference(compiled):
     N, Nu = s.controller.N, s.controller.Nu
     ref = CondensedPrediction(N, Nu, TS * vehicle.M_inv, limits.tau_max)
     fast = CondensedPrediction(N, Nu, TS * vehicle.M_inv, limits.tau_max)
-    fast.kernel = ks[0]
+    fast.kernel = ks.predict
     rng = np.random.default_rng(3)
     for x, xp in _states(50, seed=3):
         model = lpv_model(vehicle, x, TS)
@@ -343,7 +344,7 @@ def test_compiled_prediction_and_rollout_match_the_numpy_reference(compiled):
             np.testing.assert_allclose(b, a, rtol=0, atol=1e-12 * max(1.0, np.abs(a).max()))
         plan = rng.normal(0, 50, (Nu, 6))
         xs, dxs = stage_rollout(StageSchedule.frozen(model, N), x, xp, plan)
-        ys, dys = fk.frozen_rollout(ks[1], model, x, xp, plan, N)
+        ys, dys = fk.frozen_rollout(ks.rollout, model, x, xp, plan, N)
         np.testing.assert_allclose(ys, xs, rtol=0, atol=1e-12 * np.abs(xs).max())
         np.testing.assert_allclose(dys, dxs, rtol=0, atol=1e-12 * np.abs(dxs).max())
 
@@ -408,13 +409,13 @@ def test_the_compiled_plan_check_gives_check_plans_verdict(compiled):
         tau_prev = rng.normal(0, 200, 6)
         for r in (None, x[:6] + rng.normal(0, 1e-5, 6), np.r_[1e4, x[1:6]]):
             want = check_plan(model, x, xp, tau_prev, plan, N, limits, r)
-            got = fk.check_frozen(ks[2], model, x, xp, tau_prev, plan, N, limits, r)
+            got = fk.check_frozen(ks.check, model, x, xp, tau_prev, plan, N, limits, r)
             assert got == want
             verdicts.add(bool(want))
     assert verdicts == {True, False}  # both passing and failing plans were checked
     # a NaN in the plan fails the check, as in numpy
     plan = np.full((Nu, 6), np.nan)
-    assert fk.check_frozen(ks[2], model, x, xp, tau_prev, plan, N, limits, x[:6]) == \
+    assert fk.check_frozen(ks.check, model, x, xp, tau_prev, plan, N, limits, x[:6]) == \
         check_plan(model, x, xp, tau_prev, plan, N, limits, x[:6])
 
 
@@ -435,14 +436,14 @@ def test_the_fast_controller_switches_to_the_kernels_after_its_first_steps():
     for k in range(3):
         tau = c.step(k, k * TS, x, x, tau).tau
         assert (c.mpc.pred.kernel is None) == (k < 2)  # steps 0, 1 on numpy
-    assert c.mpc.pred.kernel is not None and c._rollout_kernel is not None
+    assert c.mpc.pred.kernel is not None and c.kernels is not None
     # ...a run that reaches it has them from its first step, loaded before it (so that
     # the load is not a step's time)
     long = load_scenario("case1_spiral", ["solver.preset=\"fast\"",
                                           f"simulation.duration={KERNELS_AFTER * TS}"])
     c = build_controller(long.scenario, parts.vehicle, parts.reference)
     assert c.kernels_after == 0
-    assert c.mpc.pred.kernel is not None and c._rollout_kernel is not None
+    assert c.mpc.pred.kernel is not None and c.kernels is not None
 
 
 def _same_qp(ref, fast) -> None:
@@ -468,7 +469,7 @@ def test_compiled_qp_data_match_the_numpy_updates(compiled):
     Q1 = w.Q1 + 0.1 * np.abs(w.Q1).max() * (np.eye(6, k=1) + np.eye(6, k=-1))  # not diagonal
     pair = [CondensedMPC(N, Nu, Bnu, limits, Q1, w.Q2, w.R) for _ in range(2)]
     govs = [CondensedGovernor(N, Nu, Bnu, boxed, w.P) for _ in range(2)]
-    pair[1].kernel, govs[1].kernel = ks[3], ks[4]
+    pair[1].kernel, govs[1].kernel = ks.mpc_data, ks.gov_data
     rng = np.random.default_rng(5)
     for i, (x, xp) in enumerate(_states(12, seed=5)):
         model = lpv_model(vehicle, x, TS)
@@ -495,7 +496,7 @@ def test_compiled_lpv_model_matches_the_numpy_one_and_proves_ad_regular(compiled
     proven = 0
     for x, _ in _states(40, seed=6):
         ref = lpv_model(vehicle, x, TS)
-        fast, far = fk.frozen_model(ks[5], vehicle, x, TS, Bnu)
+        fast, far = fk.frozen_model(ks.lpv, vehicle, x, TS, Bnu)
         for key in ("TsJ1", "TsJ2", "Ad", "Bnu"):
             a, b = getattr(ref, key), getattr(fast, key)
             np.testing.assert_allclose(b, a, rtol=0, atol=1e-13 * max(1.0, np.abs(a).max()))
@@ -515,7 +516,7 @@ def test_compiled_lpv_model_matches_the_numpy_one_and_proves_ad_regular(compiled
     odd = replace(vehicle, D_coef=D)
     ref = lpv_model(odd, x, TS)
     assert np.linalg.svd(ref.Ad, compute_uv=False)[-1] < AD_SIGMA_MIN
-    _, far = fk.frozen_model(ks[5], odd, x, TS, Bnu)
+    _, far = fk.frozen_model(ks.lpv, odd, x, TS, Bnu)
     assert not far
 
 
@@ -529,7 +530,7 @@ def test_compiled_screening_gives_the_numpy_screenings_answers(compiled, logs):
     mpcs = [CondensedMPC(N, Nu, TS * vehicle.M_inv, limits, w.Q1, w.Q2, w.R)
             for _ in range(2)]
     solvers = [DirectDAQP(), DirectDAQP()]
-    solvers[1].use_kernels(*ks[6:8])
+    solvers[1].use_kernels(ks)
     res = logs["default"]
     for k in range(1, res.n, 3):
         x, xp, tau_prev = res.x[k], res.x[k - 1], res.tau[k - 1]

@@ -29,7 +29,7 @@ from auvctl.controller.velocity_form import (
     ReachableReferenceProblem,
     VelocityMPCProblem,
 )
-from auvctl.controller.velocity_mpc import MPCWeights, VelocityFormMPC
+from auvctl.controller.velocity_mpc import MPCWeights, VelocityFormMPC, VelocityMPCOptions
 from auvctl.reference import Docking, Reference, Spiral
 from auvctl.run import run_scenario
 from auvctl.scenario import load_scenario
@@ -64,8 +64,8 @@ def solve(qp) -> float:
     one; for an "almost solved" one (Clarabel stops at its reduced tolerances) the
     controller's own acceptance check of such a plan, `TERMINAL_TOL` (its miss was
     1.2e-6 rad once, on an AMD EPYC's BLAS rounding)."""
-    direct = getattr(qp.problem, "dense_qp", None) is not None
-    rec = (DirectDAQP() if direct else CvxpySolve())(qp.problem, qp.variables)
+    direct = qp.dense is not None
+    rec = DirectDAQP()(qp.dense) if direct else CvxpySolve()(qp.problem, qp.variables)
     assert rec.status in (SolveStatus.OPTIMAL, SolveStatus.INACCURATE), rec
     return 1e-6 if rec.status == SolveStatus.OPTIMAL else TERMINAL_TOL
 
@@ -204,8 +204,9 @@ def test_shifted_plan_is_feasible_at_the_next_step(vehicle, scheduling):
     the model) and the QPs at k+1 are solved; the terminal residual is what the model
     change over one step leaves."""
     ctrl = VelocityFormMPC(vehicle, case1_reference(), TS, N, NU,
-                           MPCWeights(Q1, Q2, R, np.eye(6)), limits(), preview=True,
-                           scheduling=scheduling, skip_governor=False)
+                           MPCWeights(Q1, Q2, R, np.eye(6)), limits(),
+                           options=VelocityMPCOptions(preview=True, scheduling=scheduling,
+                                                      skip_governor=False))
     res = run_scenario(load_scenario("case1_spiral", ["simulation.duration=3"]),
                        controller=ctrl)
     assert all(np.all(d["fallback"] == 0) for d in res.solver.values())
@@ -319,9 +320,9 @@ def test_skipping_the_governor_is_exact_with_preview(vehicle):
     ref = Reference(Waypoints(np.array([[0.0, 0.0, 0.0], [20.0, 15.0, 0.0]]), 0.25), TS)
     kw = {"preview": True}
     a = VelocityFormMPC(vehicle, ref, TS, N, NU, MPCWeights(Q1, Q2, R, np.eye(6)), limits(),
-                        skip_governor=True, **kw)
+                        options=VelocityMPCOptions(skip_governor=True, **kw))
     b = VelocityFormMPC(vehicle, ref, TS, N, NU, MPCWeights(Q1, Q2, R, np.eye(6)), limits(),
-                        skip_governor=False, **kw)
+                        options=VelocityMPCOptions(skip_governor=False, **kw))
     skipped = 0
     tau = np.zeros(6)
     for k in range(100, 106):
@@ -392,7 +393,8 @@ def test_predicted_scheduling_starts_frozen_and_falls_back_to_frozen(vehicle, mo
             return out
 
     ctrl = Recording(vehicle, case1_reference(), TS, N, NU, MPCWeights(Q1, Q2, R, np.eye(6)),
-                     limits(), solve, preview=True, scheduling="predicted", skip_governor=False)
+                     limits(), solve, VelocityMPCOptions(preview=True, scheduling="predicted",
+                                                         skip_governor=False))
     res = run_scenario(load_scenario("case1_spiral", ["simulation.duration=0.7"]),
                        controller=ctrl)
     fallback = res.solver["mpc"]["fallback"]

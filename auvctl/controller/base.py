@@ -38,6 +38,11 @@ class ConstraintSet:
     box_lo: Array
     box_hi: Array
 
+    @property
+    def boxed(self) -> bool:
+        """Whether the workspace box bounds ``r_xyz`` on some side."""
+        return bool(np.any(np.isfinite(self.box_lo)) or np.any(np.isfinite(self.box_hi)))
+
     def tightened(self, margin: float) -> ConstraintSet:
         """The same set with input, velocity and pitch bounds shrunk by ``margin`` (a
         fraction); the workspace box is kept."""

@@ -21,8 +21,9 @@ give the same plans.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
@@ -32,6 +33,9 @@ from auvctl.kinematics import Array
 
 if TYPE_CHECKING:
     import cvxpy as cp
+
+    from auvctl.controller.fast_kernel import ControllerKernels
+    from auvctl.controller.velocity_mpc import MPCWeights, VelocityMPCOptions
 
 
 def _chol_upper(H: Array) -> Array:
@@ -176,23 +180,29 @@ class CondensedPrediction:
         return G3.reshape(-1, G.shape[1]), np.ravel(f2)
 
 
+@functools.cache
+def _dense_problem_type() -> type:
+    """The CVXPY problem class of a `DenseQP` (defined on first use: it loads CVXPY)."""
+    from auvctl.controller.solve import PreparedProblem
+
+    class DenseProblem(PreparedProblem):
+        """`DenseQP.problem`: a `PreparedProblem` whose Parameters are the QP's."""
+
+        def __init__(self, qp: DenseQP, *args: Any) -> None:
+            super().__init__(*args)
+            self.dense_qp = qp
+
+        def prepare_solve(self) -> None:
+            self.dense_qp.load_parameters()
+
+    return DenseProblem
+
+
 def _dense_problem(qp: DenseQP) -> cp.Problem:
     """``qp`` as a CVXPY problem (built on first use, `DenseQP.problem`): its parameters
     are written from ``qp``'s numpy data just before a CVXPY solve, so that a direct
     solver never pays for them."""
     import cvxpy as cp
-
-    class _DenseProblem(cp.Problem):
-        dense_qp: DenseQP
-
-        def prepare_solve(self) -> None:
-            """Write the Parameters before a solve (`auvctl.controller.solve.CvxpySolve`
-            calls it when it solves the compiled program without ``solve``)."""
-            self.dense_qp.load_parameters()
-
-        def solve(self, *args, **kwargs):
-            self.prepare_solve()
-            return super().solve(*args, **kwargs)
 
     n, m_ineq, m_eq = qp.n, qp.m_ineq, qp.m_eq
     qp.u = cp.Variable(n, name="u")
@@ -205,10 +215,7 @@ def _dense_problem(qp: DenseQP) -> cp.Problem:
         qp.E = cp.Parameter((m_eq, n), name="E")
         qp.e = cp.Parameter(m_eq, name="e")
         cons.append(qp.E @ qp.u == qp.e)
-    problem = _DenseProblem(cp.Minimize(cp.sum_squares(qp.W @ qp.u + qp.w)), cons)
-    # the direct dense solvers (`auvctl.controller.direct.DirectDAQP`) find the data here
-    problem.dense_qp = qp
-    return problem
+    return _dense_problem_type()(qp, cp.Minimize(cp.sum_squares(qp.W @ qp.u + qp.w)), cons)
 
 
 #: the lower bound of a two-sided row that has none (DAQP's infinity)
@@ -486,6 +493,11 @@ class _CondensedBase:
         return self.qp.problem
 
     @property
+    def dense(self) -> DenseQP:
+        """The QP's numbers, for a direct solver."""
+        return self.qp
+
+    @property
     def variables(self) -> list[cp.Variable]:
         return self.qp.variables
 
@@ -667,3 +679,36 @@ class CondensedWorkspaceRecovery(CondensedGovernor):
     def predicted_dnu(self) -> Array:
         p = self.pred
         return (p.DX_free + (p.Gdx @ self._u()).reshape(self.N, 12))[:, 6:]
+
+
+@dataclass(frozen=True)
+class CondensedFormulation:
+    """The controller's QPs in condensed form (`auvctl.controller.formulation.Formulation`):
+    the governor and the MPC share one prediction per step (scaled by the MPC's
+    ``tau_max``); the workspace recovery, solved only when the box is out of reach, has
+    its own and stays on numpy."""
+
+    governor: CondensedGovernor
+    mpc: CondensedMPC
+    recovery: CondensedWorkspaceRecovery | None
+    has_kernels: ClassVar[bool] = True
+
+    @classmethod
+    def build(cls, N: int, Nu: int, Bnu: Array, limits: ConstraintSet,
+              gov_limits: ConstraintSet, weights: MPCWeights,
+              options: VelocityMPCOptions) -> CondensedFormulation:
+        """The QPs for horizons ``N``, ``Nu``, ``B = [0; Bnu]`` (``Bnu = Ts M^-1``), the
+        MPC's ``limits`` and the governor's tightened ``gov_limits``. The condensed QPs
+        take preview, the stage matrices and the step's ``B`` in each ``update``: nothing
+        of ``options`` changes them."""
+        pred = CondensedPrediction(N, Nu, Bnu, limits.tau_max)
+        governor = CondensedGovernor(N, Nu, Bnu, gov_limits, weights.P, pred=pred)
+        mpc = CondensedMPC(N, Nu, Bnu, limits, weights.Q1, weights.Q2, weights.R, pred=pred)
+        recovery = (CondensedWorkspaceRecovery(N, Nu, Bnu, gov_limits, weights.P)
+                    if limits.boxed else None)
+        return cls(governor, mpc, recovery)
+
+    def use_kernels(self, kernels: ControllerKernels) -> None:
+        """The shared frozen-model prediction and both QPs' data through the kernels."""
+        self.mpc.pred.kernel = kernels.predict
+        self.mpc.kernel, self.governor.kernel = kernels.mpc_data, kernels.gov_data

@@ -20,6 +20,7 @@ from auvctl.errors import InputError, Problem
 from auvctl.kinematics import Array
 
 if TYPE_CHECKING:
+    from auvctl.controller.fast_kernel import ControllerKernels
     from auvctl.scenario import Scenario
 
 
@@ -56,8 +57,9 @@ class DirectDAQP:
         Solve on the screened rows (above); False: on all rows every time.
     """
 
+    #: `auvctl.controller.formulation.QPSolver`'s attributes: the controllers pass it the
+    #: `DenseQP` itself, not its CVXPY problem
     solver = "DAQP"
-    #: the controllers pass it the `DenseQP` itself, not its CVXPY problem
     takes_dense_qp = True
     #: DAQP's sense flags: an inequality, active at the start, at its lower bound, an
     #: equality
@@ -74,14 +76,14 @@ class DirectDAQP:
         self.options = dict(options or {})
         self.warm_start = warm_start
         self.screen = screen
-        #: the compiled ``(gather, violations)`` of `auvctl.controller.fast_kernel` (None:
-        #: numpy), given by a controller that has loaded its kernels (`use_kernels`)
-        self.kernels: tuple | None = None
+        #: the compiled kernels of `auvctl.controller.fast_kernel` (None: numpy), given by
+        #: a controller that has loaded them (`use_kernels`)
+        self.kernels: ControllerKernels | None = None
 
-    def use_kernels(self, gather, violations) -> None:
-        """Build DAQP's arrays and check the screened answer with these compiled twins of
-        `_arrays` and `_violated` (`auvctl.controller.fast_kernel`)."""
-        self.kernels = (gather, violations)
+    def use_kernels(self, kernels: ControllerKernels) -> None:
+        """Build DAQP's arrays and check the screened answer with the compiled twins of
+        `_arrays` and `_violated` (``kernels.gather``, ``kernels.violations``)."""
+        self.kernels = kernels
 
     @staticmethod
     def _warm(qp: DenseQP) -> Array:
@@ -110,8 +112,8 @@ class DirectDAQP:
             end = k + m_e
             A, upper, lower, sense = buf[0][:end], buf[1][:end], buf[2][:end], buf[3][:end]
             E, e = (d["E"], d["e"]) if m_e else (np.empty((0, qp.n)), np.empty(0))
-            self.kernels[0](A2, upper2, lower2, E, e, rows, warm, self.warm_start, A, upper,
-                            lower, sense)
+            self.kernels.gather(A2, upper2, lower2, E, e, rows, warm, self.warm_start, A,
+                                upper, lower, sense)
             return A, upper, lower, sense
         A = np.empty((k + m_e, qp.n))
         upper = np.empty(k + m_e)
@@ -140,7 +142,7 @@ class DirectDAQP:
             out = qp.workspace.get("violated")
             if out is None or len(out) != len(A):
                 out = qp.workspace["violated"] = np.empty(len(A), dtype=np.intp)
-            count = self.kernels[1](A, upper, lower, u, self.SCREEN_TOL, member, out)
+            count = self.kernels.violations(A, upper, lower, u, self.SCREEN_TOL, member, out)
             return out[:count].copy()
         Au = A @ u
         tol = self.SCREEN_TOL
@@ -150,16 +152,16 @@ class DirectDAQP:
             return bad
         return bad[~np.isin(bad, rows)]
 
-    def __call__(self, problem: DenseQP | Any, variables: Any = None,
+    def __call__(self, problem: DenseQP, variables: Any = None,
                  options: dict[str, Any] | None = None) -> SolveRecord:
-        """Solve a condensed QP: ``problem`` is the `DenseQP` itself (the controllers pass
-        it, so that its CVXPY problem is never built) or its CVXPY problem; ``variables``
-        is not used; ``options``: DAQP settings merged over `options` for this call only
-        (as `CvxpySolve`)."""
+        """Solve a condensed QP: ``problem`` is the `DenseQP` itself (a condensed QP's
+        ``dense``: its CVXPY problem is never built); ``variables`` is not used;
+        ``options``: DAQP settings merged over `options` for this call only (as
+        `CvxpySolve`)."""
         t0 = time.perf_counter()
-        qp = problem if isinstance(problem, DenseQP) else getattr(problem, "dense_qp", None)
-        if qp is None:
+        if not isinstance(problem, DenseQP):
             raise TypeError("DirectDAQP solves the condensed formulation only")
+        qp = problem
         d = qp.data
         settings = self.options if options is None else {**self.options, **options}
         try:

@@ -5,7 +5,12 @@ from __future__ import annotations
 import numpy as np
 
 from auvctl.controller.base import ConstraintSet, Controller
-from auvctl.controller.velocity_mpc import KERNELS_AFTER, MPCWeights, VelocityFormMPC
+from auvctl.controller.velocity_mpc import (
+    KERNELS_AFTER,
+    MPCWeights,
+    VelocityFormMPC,
+    VelocityMPCOptions,
+)
 from auvctl.jit import kernels_from
 from auvctl.reference import Reference
 from auvctl.scenario import Scenario, weight_matrix, workspace_bounds
@@ -60,16 +65,19 @@ def build_controller(s: Scenario, vehicle: Vehicle, reference: Reference) -> Con
         from auvctl.controller.solve import CvxpySolve
 
         solve = CvxpySolve(s.solver.name, s.solver.options)
+    options = VelocityMPCOptions(
+        formulation=s.solver.formulation,
+        governor_margin=s.solver.governor_margin,
+        skip_governor=s.solver.skip_governor,
+        preview=c.preview,
+        scheduling=c.scheduling,
+        scheduling_iterations=c.scheduling_iterations,
+        kernels=s.solver.interface == "direct",
+        kernels_after=kernels_from(s.simulation.steps, KERNELS_AFTER),
+        hold_model=None if c.hold_mass.is_model else c.hold_mass.build_vehicle(vehicle),
+    )
     return VelocityFormMPC(vehicle, reference, s.simulation.Ts, c.N, c.Nu, weights(s),
-                           constraint_set(s), solve, governor_margin=s.solver.governor_margin,
-                           formulation=s.solver.formulation,
-                           skip_governor=s.solver.skip_governor, preview=c.preview,
-                           scheduling=c.scheduling,
-                           scheduling_iterations=c.scheduling_iterations,
-                           kernels=s.solver.interface == "direct",
-                           kernels_after=kernels_from(s.simulation.steps, KERNELS_AFTER),
-                           hold_model=None if c.hold_mass.is_model
-                           else c.hold_mass.build_vehicle(vehicle))
+                           constraint_set(s), solve, options)
 
 
 def check_solver(s: Scenario, source: str) -> None:

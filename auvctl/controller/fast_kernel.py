@@ -29,7 +29,8 @@ numpy reference.
 from __future__ import annotations
 
 import math
-from typing import Any
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -431,11 +432,32 @@ def _violations(A2, up2, lo2, u, tol, member, out
     return count
 
 
-def _compile() -> tuple:
-    """numba-compile both kernels (cached on disk when a cache folder is writable)."""
+class ControllerKernels(NamedTuple):
+    """The compiled kernels (see the module docstring), by name."""
+
+    #: `CondensedPrediction.update` of the frozen model
+    predict: Callable
+    #: `auvctl.controller.lpv.stage_rollout` of a frozen schedule (`frozen_rollout`)
+    rollout: Callable
+    #: the figures of the rollout check of a plan (`check_frozen`)
+    check: Callable
+    #: `CondensedMPC.update`'s numbers from a prediction
+    mpc_data: Callable
+    #: `CondensedGovernor.update`'s numbers from a prediction
+    gov_data: Callable
+    #: `auvctl.controller.lpv.lpv_model`'s blocks (`frozen_model`)
+    lpv: Callable
+    #: DAQP's arrays of the screened rows (`DirectDAQP._arrays`)
+    gather: Callable
+    #: the screened answer's check against the other rows (`DirectDAQP._violated`)
+    violations: Callable
+
+
+def _compile() -> ControllerKernels:
+    """numba-compile the kernels (cached on disk when a cache folder is writable)."""
     import numba
 
-    def jit(cache: bool) -> tuple:
+    def jit(cache: bool) -> ControllerKernels:
         def compiled(f, **callees):
             """``f`` compiled, calling the compiled ``callees`` by their names."""
             if callees:
@@ -448,7 +470,8 @@ def _compile() -> tuple:
         check = compiled(_check, _rollout=rollout, _nanmax_excess=excess)
         mpc = compiled(_mpc_data, _rows=rows, _terminal=terminal)
         gov = compiled(_gov_data, _rows=rows, _terminal=terminal)
-        return predict, rollout, check, mpc, gov, lpv, gather, violations
+        return ControllerKernels(predict=predict, rollout=rollout, check=check, mpc_data=mpc,
+                                 gov_data=gov, lpv=lpv, gather=gather, violations=violations)
 
     return njit_cached(jit)
 
@@ -456,17 +479,16 @@ def _compile() -> tuple:
 _kernels = LazyKernel("the compiled controller kernels", ENV_VAR, _compile, "numpy")
 
 
-def kernels() -> tuple | None:
-    """``(predict, rollout, check, mpc_data, gov_data, lpv, gather, violations)`` compiled,
-    or None when numba is missing or failed, or the numpy reference is asked for
-    (`ENV_VAR`)."""
+def kernels() -> ControllerKernels | None:
+    """The compiled kernels, or None when numba is missing or failed, or the numpy
+    reference is asked for (`ENV_VAR`)."""
     return _kernels.get()
 
 
 def frozen_rollout(kernel, model, x: Array, x_prev: Array, plan: Array, N: int
                    ) -> tuple[Array, Array]:
     """`auvctl.controller.lpv.stage_rollout` of the frozen schedule through ``kernel``
-    (the second of `kernels`).
+    (`ControllerKernels.rollout`).
 
     Returns
     -------
@@ -483,7 +505,7 @@ def frozen_rollout(kernel, model, x: Array, x_prev: Array, plan: Array, N: int
 def check_frozen(kernel, model, x: Array, x_prev: Array, tau_prev: Array, plan: Array,
                  N: int, limits, r: Array | None) -> str:
     """`auvctl.controller.lpv.check_plan` through the frozen model, its figures computed
-    by ``kernel`` (the third of `kernels`), its verdict by the same
+    by ``kernel`` (`ControllerKernels.check`), its verdict by the same
     `auvctl.controller.lpv.plan_violations`."""
     from auvctl.controller.lpv import plan_violations
 
@@ -503,7 +525,7 @@ _NO_R = np.empty(0)
 
 
 def frozen_model(kernel, vehicle, x: Array, Ts: float, Bnu: Array) -> tuple[Any, bool]:
-    """`auvctl.controller.lpv.lpv_model` through ``kernel`` (the sixth of `kernels`).
+    """`auvctl.controller.lpv.lpv_model` through ``kernel`` (`ControllerKernels.lpv`).
 
     Parameters
     ----------

@@ -15,6 +15,7 @@ from auvctl.errors import InputError, Problem
 from auvctl.kinematics import Array
 
 if TYPE_CHECKING:
+    from auvctl.controller.fast_kernel import ControllerKernels
     from auvctl.scenario import Scenario
 
 #: what a failing solve raises: CVXPY's `SolverError` (CVXPY turns a solver's own failure,
@@ -145,6 +146,7 @@ def set_parameter(param: cp.Parameter, value: Any) -> None:
         A wrong shape (CVXPY's message), or whatever CVXPY's setter raises.
     """
     arr = np.asarray(value)
+    # kept on CVXPY's Parameter (a class not ours: an attribute it may not have yet)
     kind = getattr(param, "_auvctl_kind", None)
     if kind is None:  # a Parameter's attributes are fixed at construction
         attrs = param.attributes
@@ -161,6 +163,20 @@ def set_parameter(param: cp.Parameter, value: Any) -> None:
         raise ValueError(f"Invalid dimensions {arr.shape} for Parameter value.")
     # a scalar as CVXPY keeps a Python float, an array as a float copy
     param.save_value(float(arr) if arr.ndim == 0 else np.array(arr, dtype=float))
+
+
+class PreparedProblem(cp.Problem):
+    """A CVXPY problem whose Parameters are written from other data just before each solve
+    (`prepare_solve`): by its own ``solve``, and by `CvxpySolve` when it solves the compiled
+    program without calling ``solve``."""
+
+    def prepare_solve(self) -> None:
+        """Write the Parameters."""
+        raise NotImplementedError
+
+    def solve(self, *args: Any, **kwargs: Any) -> Any:
+        self.prepare_solve()
+        return super().solve(*args, **kwargs)
 
 
 class CvxpySolve:
@@ -190,11 +206,17 @@ class CvxpySolve:
     compiles it.
     """
 
+    #: it takes a QP's CVXPY problem and variables (`auvctl.controller.formulation.QPSolver`)
+    takes_dense_qp = False
+
     def __init__(self, solver: str = "CLARABEL", options: dict[str, Any] | None = None,
                  fast_path: bool = True):
         self.solver = solver.upper()
         self.options = {**DEFAULT_OPTIONS.get(self.solver, {}), **(options or {})}
         self.fast_path = fast_path and self.solver == "CLARABEL"
+
+    def use_kernels(self, kernels: ControllerKernels) -> None:
+        """Nothing to switch: CVXPY's solves have no compiled twins."""
 
     def __call__(self, problem: cp.Problem, variables: list[cp.Variable],
                  options: dict[str, Any] | None = None) -> SolveRecord:
@@ -258,9 +280,8 @@ class CvxpySolve:
                 # problem.solve)
                 problem._auvctl_clarabel = _ClarabelProgram.build(problem, opts, key)
             return
-        prepare = getattr(problem, "prepare_solve", None)
-        if prepare is not None:
-            prepare()
+        if isinstance(problem, PreparedProblem):
+            problem.prepare_solve()
         program.solve(problem, key, opts)
 
 
@@ -270,6 +291,7 @@ _UNBUILT = object()
 def _fast_program(problem: cp.Problem) -> _ClarabelProgram | None:
     """The problem's `_ClarabelProgram`, when it has one that may be used now: built, the
     compiled program CVXPY still caches, ``solve`` not replaced on the instance."""
+    # kept on CVXPY's problem object (a class not ours: an attribute it may not have yet)
     program = getattr(problem, "_auvctl_clarabel", None)
     if (program is None or program is _UNBUILT or "solve" in vars(problem)
             or problem._cache.param_prog is not program.prog):
@@ -279,13 +301,13 @@ def _fast_program(problem: cp.Problem) -> _ClarabelProgram | None:
 
 def _may_build(problem: cp.Problem) -> bool:
     """Whether to try a `_ClarabelProgram` for ``problem``: not yet tried, ``solve`` the
-    plain one (or one that only prepares the Parameters, ``prepare_solve``)."""
+    plain one (or one that only prepares the Parameters, `PreparedProblem`)."""
     if getattr(problem, "_auvctl_clarabel", _UNBUILT) is not _UNBUILT:
         program = problem._auvctl_clarabel
         # tried and refused (None) stays refused; a stale one (recompiled) is rebuilt
         if program is None or problem._cache.param_prog is program.prog:
             return False
-    plain = type(problem).solve is cp.Problem.solve or hasattr(problem, "prepare_solve")
+    plain = type(problem).solve in (cp.Problem.solve, PreparedProblem.solve)
     return plain and "solve" not in vars(problem)
 
 

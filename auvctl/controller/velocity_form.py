@@ -15,6 +15,9 @@ keeps every constraint row short (stage-wise sparse) for the solver.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, ClassVar
+
 import cvxpy as cp
 import numpy as np
 
@@ -22,6 +25,10 @@ from auvctl.controller.base import ConstraintSet
 from auvctl.controller.lpv import LPVModel, StageSchedule, free_response
 from auvctl.controller.solve import set_parameter
 from auvctl.kinematics import Array
+
+if TYPE_CHECKING:
+    from auvctl.controller.fast_kernel import ControllerKernels
+    from auvctl.controller.velocity_mpc import MPCWeights, VelocityMPCOptions
 
 
 class VelocityFormPrediction:
@@ -259,6 +266,9 @@ class ReachableReferenceProblem:
     of the horizon (the problem is the same).
     """
 
+    #: no condensed numbers: a direct solver cannot take it
+    dense = None
+
     def __init__(self, N: int, Nu: int, Bnu: Array, limits: ConstraintSet, P: Array,
                  eps: float = 1e-8, scheduled: bool = False, variable_b: bool = False):
         self.prediction = pred = VelocityFormPrediction(N, Nu, Bnu, limits, scheduled,
@@ -352,6 +362,7 @@ class WorkspaceRecoveryProblem:
         self.problem = cp.Problem(cp.Minimize(objective), cons)
         self._y_d = np.zeros(6)
 
+    dense = None
     update = ReachableReferenceProblem.update
     reference = ReachableReferenceProblem.reference
     objective = ReachableReferenceProblem.objective
@@ -409,6 +420,9 @@ class VelocityMPCProblem:
     feasible; the fallbacks (`PlanMemory`) cover what is left. The test suite checks the
     nominal statement at logged states and that the QPs of the next logged state solve.
     """
+
+    #: no condensed numbers: a direct solver cannot take it
+    dense = None
 
     def __init__(self, N: int, Nu: int, Bnu: Array, limits: ConstraintSet, Q1: Array,
                  Q2: Array, R: Array, preview: bool = False, scheduled: bool = False,
@@ -497,3 +511,39 @@ class VelocityMPCProblem:
     @property
     def variables(self) -> list[cp.Variable]:
         return [self.prediction.dtau_vec]
+
+
+@dataclass(frozen=True)
+class SparseFormulation:
+    """The controller's QPs as the stage-wise CVXPY problems of this module
+    (`auvctl.controller.formulation.Formulation`)."""
+
+    governor: ReachableReferenceProblem
+    mpc: VelocityMPCProblem
+    recovery: WorkspaceRecoveryProblem | None
+    #: CVXPY builds their data: no numpy arithmetic with compiled twins
+    has_kernels: ClassVar[bool] = False
+
+    @classmethod
+    def build(cls, N: int, Nu: int, Bnu: Array, limits: ConstraintSet,
+              gov_limits: ConstraintSet, weights: MPCWeights,
+              options: VelocityMPCOptions) -> SparseFormulation:
+        """The problems for horizons ``N``, ``Nu``, ``B = [0; Bnu]`` (``Bnu = Ts M^-1``),
+        the MPC's ``limits`` and the governor's tightened ``gov_limits``: with preview and
+        the stage matrices as ``options`` asks, and ``B`` a parameter (written from each
+        step's model) only with a hold model. The recovery is compiled on its first use."""
+        scheduled = options.scheduling == "predicted"
+        variable_b = options.hold_model is not None
+        governor = ReachableReferenceProblem(N, Nu, Bnu, gov_limits, weights.P,
+                                             scheduled=scheduled, variable_b=variable_b)
+        mpc = VelocityMPCProblem(N, Nu, Bnu, limits, weights.Q1, weights.Q2, weights.R,
+                                 preview=options.preview, scheduled=scheduled,
+                                 variable_b=variable_b)
+        recovery = (WorkspaceRecoveryProblem(N, Nu, Bnu, gov_limits, weights.P,
+                                             variable_b=variable_b)
+                    if limits.boxed else None)
+        return cls(governor, mpc, recovery)
+
+    def use_kernels(self, kernels: ControllerKernels) -> None:
+        """Refused: the compiled kernels are the condensed QPs' (`has_kernels`)."""
+        raise TypeError("the sparse formulation has no compiled kernels")

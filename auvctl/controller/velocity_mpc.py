@@ -19,8 +19,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from functools import partial
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
@@ -34,12 +33,8 @@ from auvctl.controller.base import (
     SolveStatus,
     apply_increment,
 )
-from auvctl.controller.condensed import (
-    CondensedGovernor,
-    CondensedMPC,
-    CondensedPrediction,
-    CondensedWorkspaceRecovery,
-)
+from auvctl.controller.condensed import CondensedFormulation
+from auvctl.controller.formulation import QP, Formulation, QPSolver, StepData, solve_args
 from auvctl.controller.lpv import (
     StageSchedule,
     ad_message,
@@ -52,8 +47,7 @@ from auvctl.reference import Reference
 from auvctl.vehicle import Vehicle
 
 if TYPE_CHECKING:
-    from auvctl.controller.direct import DirectDAQP
-    from auvctl.controller.solve import CvxpySolve
+    from auvctl.controller.fast_kernel import ControllerKernels
 
 
 @dataclass(frozen=True)
@@ -113,16 +107,16 @@ RESOLVE_OPTIONS: dict[str, dict[str, Any]] = {
 }
 
 
-def checked_answer(solve: Callable[..., SolveRecord], problem: Any, variables: list,
-                   rec: SolveRecord, check: Callable[[], str]) -> bool:
+def checked_answer(solve: QPSolver, problem: Any, variables: Any, rec: SolveRecord,
+                   check: Callable[[], str]) -> bool:
     """Whether a solve's answer may be used; an inaccurate one that fails its check is
     solved once more, more accurately (`RESOLVE_OPTIONS`), before it is given up.
 
     Parameters
     ----------
-    solve : callable
-        The controller's solve function (`CvxpySolve`); its ``solver`` attribute picks the
-        re-solve's settings (a solver without them is not re-solved).
+    solve : QPSolver
+        The controller's solver; its ``solver`` name picks the re-solve's settings (a
+        solver without them is not re-solved).
     problem, variables
         The QP just solved, as passed to ``solve``.
     rec : SolveRecord
@@ -147,7 +141,7 @@ def checked_answer(solve: Callable[..., SolveRecord], problem: Any, variables: l
         rec.note("inaccurate answer checked and used")
         return True
     rec.note(f"inaccurate answer rejected: {why}")
-    options = RESOLVE_OPTIONS.get(getattr(solve, "solver", ""))
+    options = RESOLVE_OPTIONS.get(solve.solver)
     if options is None:
         return False
     again = solve(problem, variables, options=options)
@@ -201,38 +195,30 @@ class PlanMemory:
         return applied[0], applied[1], kind
 
 
-class VelocityFormMPC:
-    """The velocity-form LPV-MPC with the reachable-reference governor (Algorithm 1).
+@dataclass(frozen=True)
+class VelocityMPCOptions:
+    """How `VelocityFormMPC` is set up beyond its horizons, weights and limits: the
+    scenario's ``[solver]`` and ``[controller]`` choices (`auvctl.controller.factory`
+    builds them). The defaults are the paper's controller on the default path.
 
-    Parameters
+    Attributes
     ----------
-    vehicle : Vehicle
-        Supplies ``M`` and ``C``, ``D`` for the LPV model (16).
-    reference : Reference
-        ``y^d(k)``, including the docking transition.
-    Ts : float
-        Control step, s.
-    N, Nu : int
-        Prediction and control horizons.
-    weights : MPCWeights
-    limits : ConstraintSet
-    solve : CvxpySolve, optional
-        How each QP is solved (CLARABEL by default); tests inject faulty solvers here.
-    governor_margin : float
-        Fraction by which the governor tightens the input, velocity and pitch bounds, so
-        that ``r(k)`` lies strictly inside what (22) can reach and (22) keeps an interior.
     formulation : {"sparse", "condensed"}
         The stage-wise CVXPY problems (`auvctl.controller.velocity_form`) or the same
         problems condensed (`auvctl.controller.condensed`).
+    governor_margin : float
+        Fraction by which the governor tightens the input, velocity and pitch bounds, so
+        that ``r(k)`` lies strictly inside what (22) can reach and (22) keeps an interior.
     skip_governor : bool
         When the last target was reachable, first solve (22) with ``r`` = the minimiser of
-        (20) without its reachability constraint (`unconstrained_reference`: ``y^d(k)``,
-        or its projection on the workspace box). If the plan, rolled out through the
-        prediction model, meets the governor's TIGHTENED bounds and the terminal conditions
-        (`auvctl.controller.lpv.check_plan`), the target lies in (20)'s feasible set and
-        is its minimiser: (20) is skipped and that plan is used. Otherwise the trial is
-        recorded as ``mpc_trial`` and (20) and (22) are solved as usual. The skip gives
-        the answer of (20) to solver accuracy, never a reference (20) would not give.
+        (20) without its reachability constraint (`VelocityFormMPC.unconstrained_reference`:
+        ``y^d(k)``, or its projection on the workspace box). If the plan, rolled out
+        through the prediction model, meets the governor's TIGHTENED bounds and the
+        terminal conditions (`auvctl.controller.lpv.check_plan`), the target lies in (20)'s
+        feasible set and is its minimiser: (20) is skipped and that plan is used.
+        Otherwise the trial is recorded as ``mpc_trial`` and (20) and (22) are solved as
+        usual. The skip gives the answer of (20) to solver accuracy, never a reference
+        (20) would not give.
     preview : bool
         ``controller.preview``: (22)'s stage cost compares ``y(k+j|k)`` with ``y^d(k+j)``
         (its position clipped into the workspace box), ``j = 1..N-1``, and (20) returns
@@ -251,15 +237,122 @@ class VelocityFormMPC:
     kernels : bool
         With ``"condensed"``: the frozen-model prediction and the rollout checks through
         the numba kernels of `auvctl.controller.fast_kernel` (the fast path; the same
-        numbers to rounding), when numba is available, from step `KERNELS_AFTER` on
-        (``kernels_after``). False: numpy only.
+        numbers to rounding), when numba is available, from step ``kernels_after`` on.
+        False: numpy only.
+    kernels_after : int
+        Steps on numpy before the kernels take over (`KERNELS_AFTER`; 0: from the start).
     hold_model : Vehicle, optional
         ``controller.hold_mass``: on the steps where Algorithm 1 takes ``Q2`` (a constant
         reference: the docked hold) every prediction's input matrix is
         ``B = [0; Ts M_h^-1]`` with ``hold_model``'s ``M``; ``Ad``, and ``B`` on the
-        other steps, keep ``vehicle``'s. The condensed QPs take ``B`` with each step's
-        model; the sparse ones then carry it as a parameter. Needs frozen scheduling.
-        None: the paper's controller.
+        other steps, keep the controller's vehicle's. The condensed QPs take ``B`` with
+        each step's model; the sparse ones then carry it as a parameter. Needs frozen
+        scheduling. None: the paper's controller.
+
+    Raises
+    ------
+    ValueError
+        An unknown formulation or scheduling, or a hold model with predicted scheduling.
+    """
+
+    formulation: str = "sparse"
+    governor_margin: float = 0.01
+    skip_governor: bool = True
+    preview: bool = False
+    scheduling: str = "frozen"
+    scheduling_iterations: int = 1
+    kernels: bool = False
+    kernels_after: int = KERNELS_AFTER
+    hold_model: Vehicle | None = None
+
+    def __post_init__(self) -> None:
+        if self.hold_model is not None and self.scheduling != "frozen":
+            raise ValueError("a hold_model needs frozen scheduling")
+        if self.scheduling not in ("frozen", "predicted"):
+            raise ValueError(f"unknown scheduling {self.scheduling!r}")
+        if self.formulation not in ("sparse", "condensed"):
+            raise ValueError(f"unknown formulation {self.formulation!r}")
+
+
+def build_formulation(N: int, Nu: int, Bnu: Array, limits: ConstraintSet,
+                      gov_limits: ConstraintSet, weights: MPCWeights,
+                      options: VelocityMPCOptions) -> Formulation:
+    """The QPs of ``options.formulation`` (see `CondensedFormulation.build`)."""
+    if options.formulation == "condensed":
+        build = CondensedFormulation.build
+    else:
+        # the CVXPY problems: they load CVXPY (the condensed ones only if solved by it)
+        from auvctl.controller.velocity_form import SparseFormulation
+
+        build = SparseFormulation.build
+    return build(N, Nu, Bnu, limits, gov_limits, weights, options)
+
+
+@dataclass
+class GovernorOutcome:
+    """What the governor gave (`VelocityFormMPC.reachable_reference`)."""
+
+    #: ``r(k)``, (6,), m and rad
+    r: Array
+    #: the governor's record (a workspace recovery's time and iterations added to it)
+    record: SolveRecord
+    #: the QP whose plan is the MPC's fallback (None: no plan)
+    source: QP | None
+
+
+@dataclass
+class PairOutcome:
+    """What one pass of (20) then (22) gave (`VelocityFormMPC._solve_pair`)."""
+
+    #: the reference (22) was solved with, (6,), m and rad
+    r: Array
+    #: the records of the governor (SKIPPED when the skip proved the target reachable),
+    #: of (22), and of the skip's trial of (22) when it failed (else SKIPPED)
+    governor: SolveRecord
+    mpc: SolveRecord
+    trial: SolveRecord
+    #: the QP whose plan is the MPC's fallback (None: none)
+    source: QP | None
+    #: the skip's target (None: no skip tried)
+    target: Array | None
+    #: whether (22)'s answer passed its checks
+    mpc_ok: bool
+
+
+class AppliedInput(NamedTuple):
+    """The input of a step and how it came about (`VelocityFormMPC._applied_input`)."""
+
+    #: ``tau(k)``, N and N m
+    tau: Array
+    #: what the clip to ``tau_max`` added (`ControlStep.tau_clipped`)
+    clipped: Array
+    #: the applied plan's ``Delta nu(k+j|k)`` (None: no plan)
+    dnu: Array | None
+    #: ``tau(k-1)`` held: no plan left
+    degraded: bool
+
+
+class VelocityFormMPC:
+    """The velocity-form LPV-MPC with the reachable-reference governor (Algorithm 1).
+
+    Parameters
+    ----------
+    vehicle : Vehicle
+        Supplies ``M`` and ``C``, ``D`` for the LPV model (16).
+    reference : Reference
+        ``y^d(k)``, including the docking transition.
+    Ts : float
+        Control step, s.
+    N, Nu : int
+        Prediction and control horizons.
+    weights : MPCWeights
+    limits : ConstraintSet
+    solve : QPSolver, optional
+        How each QP is solved (`CvxpySolve`, CLARABEL, by default; `DirectDAQP` for the
+        condensed QPs); tests inject faulty solvers here.
+    options : VelocityMPCOptions, optional
+        The formulation, the governor skip, preview, scheduling, the compiled kernels and
+        the hold's mass matrix; the defaults are the paper's controller.
 
     Every usable answer is checked before it is applied: an INACCURATE one only when its
     plan meets the constraints and terminal conditions (`check_plan`, through the same
@@ -274,97 +367,80 @@ class VelocityFormMPC:
     #: reachable (then the governor and (22) are solved as usual); SKIPPED otherwise
     qp_names = ("governor", "mpc", "mpc_trial")
 
-    def __init__(
-        self,
-        vehicle: Vehicle,
-        reference: Reference,
-        Ts: float,
-        N: int,
-        Nu: int,
-        weights: MPCWeights,
-        limits: ConstraintSet,
-        solve: CvxpySolve | DirectDAQP | None = None,
-        governor_margin: float = 0.01,
-        formulation: str = "sparse",
-        skip_governor: bool = True,
-        preview: bool = False,
-        scheduling: str = "frozen",
-        scheduling_iterations: int = 1,
-        kernels: bool = False,
-        kernels_after: int = KERNELS_AFTER,
-        hold_model: Vehicle | None = None,
-    ):
+    def __init__(self, vehicle: Vehicle, reference: Reference, Ts: float, N: int, Nu: int,
+                 weights: MPCWeights, limits: ConstraintSet, solve: QPSolver | None = None,
+                 options: VelocityMPCOptions | None = None):
+        options = options if options is not None else VelocityMPCOptions()
         self.vehicle, self.reference, self.Ts = vehicle, reference, float(Ts)
         self.N, self.Nu, self.weights, self.limits = N, Nu, weights, limits
         self.horizon = N
+        self.options = options
         if solve is None:
             from auvctl.controller.solve import CvxpySolve
 
             solve = CvxpySolve()
-        self.solve = solve
-        self._Bnu = Bnu = Ts * vehicle.M_inv
-        #: the vehicle whose M gives B on this step (`hold_model` on the Q2 steps)
-        self._input_model = vehicle
-        self.hold_model = hold_model
-        if hold_model is not None:
-            if scheduling != "frozen":
-                raise ValueError("a hold_model needs frozen scheduling")
-            self._Bnu_of = {False: Bnu, True: Ts * hold_model.M_inv}
-        self.gov_limits = gov_limits = limits.tightened(governor_margin)
-        self._boxed = boxed = bool(np.any(np.isfinite(limits.box_lo))
-                                   or np.any(np.isfinite(limits.box_hi)))
-        if scheduling not in ("frozen", "predicted"):
-            raise ValueError(f"unknown scheduling {scheduling!r}")
-        self.preview, self.scheduling = bool(preview), scheduling
-        self.scheduling_iterations = int(scheduling_iterations)
-        scheduled = scheduling == "predicted"
-        if formulation == "condensed":
-            # one prediction per step for both problems (scaled by the MPC's tau_max)
-            pred = CondensedPrediction(N, Nu, Bnu, limits.tau_max)
-            self.governor = CondensedGovernor(N, Nu, Bnu, gov_limits, weights.P, pred=pred)
-            self.mpc = CondensedMPC(N, Nu, Bnu, limits, weights.Q1, weights.Q2, weights.R,
-                                    pred=pred)
-            recovery = CondensedWorkspaceRecovery
-        elif formulation == "sparse":
-            # the CVXPY problems: they load CVXPY (the condensed ones only if solved by it)
-            from auvctl.controller.velocity_form import (
-                ReachableReferenceProblem,
-                VelocityMPCProblem,
-                WorkspaceRecoveryProblem,
-            )
-
-            # with a hold_model B is a parameter, written from each step's model
-            var_b = hold_model is not None
-            self.governor = ReachableReferenceProblem(N, Nu, Bnu, gov_limits, weights.P,
-                                                      scheduled=scheduled, variable_b=var_b)
-            self.mpc = VelocityMPCProblem(N, Nu, Bnu, limits, weights.Q1, weights.Q2,
-                                          weights.R, preview=preview, scheduled=scheduled,
-                                          variable_b=var_b)
-            recovery = partial(WorkspaceRecoveryProblem, variable_b=var_b)
-        else:
-            raise ValueError(f"unknown formulation {formulation!r}")
-        # (20) when the box is out of reach; compiled on its first use only
-        self.recovery = recovery(N, Nu, Bnu, gov_limits, weights.P) if boxed else None
-        self.formulation = formulation
-        #: the compiled frozen-model rollout check (None: `check_plan` in numpy)
-        self._rollout_kernel = None
-        #: the compiled LPV model (None: `lpv_model` in numpy)
-        self._lpv_kernel = None
-        self._kernels_pending = kernels and formulation == "condensed"
-        self.kernels_after = int(kernels_after)
-        self._steps = 0
-        if self._kernels_pending and self.kernels_after <= 0:
-            # from the first step on (numba loads their cached code at their first call,
-            # in that step)
-            self._load_kernels()
+        self.solve: QPSolver = solve
+        self._init_input_model(Ts, options.hold_model)
+        self.gov_limits = limits.tightened(options.governor_margin)
+        self._boxed = limits.boxed
+        self.preview, self.scheduling = bool(options.preview), options.scheduling
+        self.scheduling_iterations = int(options.scheduling_iterations)
+        self.skip_governor = options.skip_governor
+        self.formulation = options.formulation
+        self.qps = build_formulation(N, Nu, self._Bnu, limits, self.gov_limits, weights,
+                                     options)
+        # (20) when the box is out of reach (None without a box; compiled on first use)
+        self.governor, self.mpc, self.recovery = (self.qps.governor, self.qps.mpc,
+                                                  self.qps.recovery)
+        self._init_kernels(options)
         self.memory = PlanMemory(Nu)
         self.r_prev: Array | None = None
-        self.skip_governor = skip_governor
         self._last_reachable = False
         # the plan the next step's "predicted" schedule is built along (None: frozen)
         self._schedule_plan: Array | None = None
         #: the stage matrices of the last step (None: frozen), for diagnostics and tests
         self.schedule: StageSchedule | None = None
+
+    def _init_input_model(self, Ts: float, hold_model: Vehicle | None) -> None:
+        """``B``'s block ``Ts M^-1`` of the vehicle, and of the hold model on the steps
+        that take it (`_select_input_model`)."""
+        self._Bnu = Bnu = Ts * self.vehicle.M_inv
+        #: the vehicle whose M gives B on this step (`hold_model` on the Q2 steps)
+        self._input_model = self.vehicle
+        self.hold_model = hold_model
+        if hold_model is not None:
+            self._Bnu_of = {False: Bnu, True: Ts * hold_model.M_inv}
+
+    def _select_input_model(self, use_Q2: bool) -> None:
+        """The step's input matrix: the hold model's on Algorithm 1's ``Q2`` steps."""
+        if self.hold_model is not None:
+            # the QPs take B with the step's model (the sparse ones as a parameter)
+            self._input_model = self.hold_model if use_Q2 else self.vehicle
+            self._Bnu = self._Bnu_of[bool(use_Q2)]
+
+    def _init_kernels(self, options: VelocityMPCOptions) -> None:
+        """The compiled kernels, pending until step ``kernels_after`` (loaded now when 0)."""
+        #: the compiled kernels (None: the numpy prediction, `lpv_model`, `check_plan`)
+        self.kernels: ControllerKernels | None = None
+        self._kernels_pending = options.kernels and self.qps.has_kernels
+        self.kernels_after = int(options.kernels_after)
+        self._steps = 0
+        if self._kernels_pending and self.kernels_after <= 0:
+            # from the first step on (numba loads their cached code at their first call,
+            # in that step)
+            self._load_kernels()
+
+    def _load_kernels(self) -> None:
+        """Switch the prediction, the QPs' data, the LPV model, the rollout checks and the
+        solver's own arithmetic to the compiled kernels (once)."""
+        from auvctl.controller.fast_kernel import kernels as compiled
+
+        self._kernels_pending = False
+        ks = compiled()
+        if ks is not None:
+            self.kernels = ks
+            self.qps.use_kernels(ks)
+            self.solve.use_kernels(ks)
 
     def clip_to_workspace(self, y: Array) -> Array:
         """``y`` with its position clipped into the workspace box (a copy)."""
@@ -411,7 +487,7 @@ class VelocityFormMPC:
         out[:3] = np.clip(y_d[:3], lim.box_lo, lim.box_hi)
         return out
 
-    def _update_and_solve(self, qp, *data, **kw) -> SolveRecord:
+    def _update_and_solve(self, qp: QP, *data, **kw) -> SolveRecord:
         """Write the step's data into ``qp`` and solve it. Data a QP cannot take (the
         condensed Hessian of a diverging state is not numerically positive definite, say)
         count as a failed solve, so the fallbacks take over; any other exception is a bug
@@ -422,144 +498,170 @@ class VelocityFormMPC:
             return SolveRecord(status=SolveStatus.ERROR, message=f"{type(exc).__name__}: {exc}")
         return self.solve(*self.solve_args(qp))
 
-    def solve_args(self, qp) -> tuple:
-        """What ``self.solve`` takes for ``qp``: a direct solver the condensed QP itself (its
-        CVXPY problem is then never built), any other the CVXPY problem and variables."""
-        dense = getattr(qp, "qp", None)
-        if dense is not None and getattr(self.solve, "takes_dense_qp", False):
-            return dense, None
-        return qp.problem, qp.variables
+    def solve_args(self, qp: QP) -> tuple:
+        """What ``self.solve`` takes for ``qp`` (`auvctl.controller.formulation.solve_args`:
+        a direct solver the condensed QP itself, any other the CVXPY problem and
+        variables)."""
+        return solve_args(self.solve, qp)
 
-    def _checked(self, rec: SolveRecord, qp, r: Callable[[], Array], limits: ConstraintSet,
-                 data: tuple, schedule: StageSchedule | None = None) -> bool:
+    def _checked(self, rec: SolveRecord, qp: QP, r: Callable[[], Array],
+                 limits: ConstraintSet, data: StepData,
+                 schedule: StageSchedule | None = None) -> bool:
         """Whether ``qp``'s answer may be used (`checked_answer`): OPTIMAL, or INACCURATE
         with a plan that, rolled out through the prediction model, meets ``limits`` and the
         terminal conditions (`check_plan`), re-solved once when it does not. ``r`` gives
         the terminal reference of the answer the QP holds (the governor's is its own)."""
-        model, x, x_prev, tau_prev = data
         return checked_answer(
             self.solve, *self.solve_args(qp), rec,
-            lambda: self._check_plan(model, x, x_prev, tau_prev, qp.plan(), limits, r(),
-                                     schedule))
-
-    def _load_kernels(self) -> None:
-        """Switch the prediction and the rollout checks to the compiled kernels (once)."""
-        from auvctl.controller.fast_kernel import kernels as compiled
-
-        self._kernels_pending = False
-        ks = compiled()
-        if ks is not None:
-            predict, _, self._rollout_kernel, mpc_data, gov_data, self._lpv_kernel = ks[:6]
-            self.mpc.pred.kernel = predict
-            self.mpc.kernel, self.governor.kernel = mpc_data, gov_data
-            if hasattr(self.solve, "use_kernels"):  # DirectDAQP
-                self.solve.use_kernels(*ks[6:8])
+            lambda: self._check_plan(*data, qp.plan(), limits, r(), schedule))
 
     def _model(self, x: Array):
         """Eq. (16) at ``x`` (`lpv_model`, or its compiled twin) and whether ``Ad`` is known
         to be far from singular (then `ad_message` has nothing to say; False: ask it)."""
-        if self._lpv_kernel is None:
+        if self.kernels is None:
             return lpv_model(self.vehicle, x, self.Ts, self._input_model), False
         from auvctl.controller.fast_kernel import frozen_model
 
-        return frozen_model(self._lpv_kernel, self.vehicle, x, self.Ts, self._Bnu)
+        return frozen_model(self.kernels.lpv, self.vehicle, x, self.Ts, self._Bnu)
 
     def _check_plan(self, model, x: Array, x_prev: Array, tau_prev: Array, plan: Array,
                     limits: ConstraintSet, r: Array | None,
                     schedule: StageSchedule | None = None) -> str:
         """`check_plan`, through the compiled rollout for the frozen model when the
         controller has it."""
-        if schedule is not None or self._rollout_kernel is None:
+        if schedule is not None or self.kernels is None:
             return check_plan(model, x, x_prev, tau_prev, plan, self.N, limits, r, schedule)
         from auvctl.controller.fast_kernel import check_frozen
 
-        return check_frozen(self._rollout_kernel, model, x, x_prev, tau_prev, plan, self.N,
+        return check_frozen(self.kernels.check, model, x, x_prev, tau_prev, plan, self.N,
                             limits, r)
 
-    def reachable_reference(self, rec: SolveRecord, x: Array, data: tuple, y_d: Array,
-                            schedule: StageSchedule | None = None
-                            ) -> tuple[Array, SolveRecord, object | None]:
-        """The outcome of (20); when the workspace is out of reach within the horizon
-        ((20) infeasible), that of the recovery problem; on failure fall back to
-        ``r(k-1)``, then ``y(k)``.
-
-        Returns
-        -------
-        r : (6,) array
-        rec : SolveRecord
-            The governor's record (the recovery's time and iterations added to it).
-        source : QP or None
-            The problem whose plan is the MPC's fallback (None: no plan).
-        """
+    def reachable_reference(self, rec: SolveRecord, data: StepData, y_d: Array,
+                            schedule: StageSchedule | None = None) -> GovernorOutcome:
+        """The outcome of (20), whose record is ``rec``; when the workspace is out of reach
+        within the horizon ((20) infeasible), that of the recovery problem; on failure
+        fall back to ``r(k-1)``, then ``y(k)``."""
         g = self.governor
         if rec.status in USABLE and self._checked(rec, g, g.reference, self.gov_limits,
                                                   data, schedule):
             rec.objective = g.objective()
-            return g.reference(), rec, g
+            return GovernorOutcome(g.reference(), rec, g)
         if rec.status == SolveStatus.INFEASIBLE and self.recovery is not None:
-            b = self.recovery
-            rb = self._update_and_solve(b, *data, y_d)
-            rec.time += rb.time
-            rec.iterations += max(rb.iterations, 0)
-            lim = self.gov_limits
-            unboxed = ConstraintSet(lim.tau_max, lim.velocity_max, lim.theta_max,
-                                    np.full(3, -np.inf), np.full(3, np.inf))
-            if rb.status in USABLE and self._checked(rb, b, b.reference, unboxed, data):
-                r = b.reference()
-                out = float(np.max(np.maximum(lim.box_lo - r[:3], r[:3] - lim.box_hi)))
-                rec.fallback, rec.objective = Fallback.WORKSPACE_RECOVERY, b.objective()
-                rec.note(f"workspace out of reach within the horizon; recovery QP: r is "
-                         f"{max(out, 0.0):.3g} m outside the box"
-                         + (f" ({rb.message})" if rb.message else ""))
-                return r, rec, b
-            rec.note(f"workspace recovery failed: {rb.status.name} {rb.message}".rstrip())
+            recovered = self._recover(rec, data, y_d)
+            if recovered is not None:
+                return recovered
         rec.fallback = Fallback.PREVIOUS_REFERENCE
-        r = self.r_prev if self.r_prev is not None else x[:6].copy()
-        return r, rec, None
+        r = self.r_prev if self.r_prev is not None else data.x[:6].copy()
+        return GovernorOutcome(r, rec, None)
 
-    def _solve_pair(self, model, x: Array, x_prev: Array, tau_prev: Array, y_d: Array,
-                    use_Q2: bool, stage_refs: Array | None, schedule: StageSchedule | None):
+    def _recover(self, rec: SolveRecord, data: StepData, y_d: Array) -> GovernorOutcome | None:
+        """The workspace recovery after (20) proved the box out of reach: its outcome, its
+        time and iterations added to the governor's record ``rec`` (None: it failed)."""
+        b = self.recovery
+        rb = self._update_and_solve(b, *data, y_d)
+        rec.time += rb.time
+        rec.iterations += max(rb.iterations, 0)
+        lim = self.gov_limits
+        unboxed = ConstraintSet(lim.tau_max, lim.velocity_max, lim.theta_max,
+                                np.full(3, -np.inf), np.full(3, np.inf))
+        if rb.status in USABLE and self._checked(rb, b, b.reference, unboxed, data):
+            r = b.reference()
+            out = float(np.max(np.maximum(lim.box_lo - r[:3], r[:3] - lim.box_hi)))
+            rec.fallback, rec.objective = Fallback.WORKSPACE_RECOVERY, b.objective()
+            rec.note(f"workspace out of reach within the horizon; recovery QP: r is "
+                     f"{max(out, 0.0):.3g} m outside the box"
+                     + (f" ({rb.message})" if rb.message else ""))
+            return GovernorOutcome(r, rec, b)
+        rec.note(f"workspace recovery failed: {rb.status.name} {rb.message}".rstrip())
+        return None
+
+    def _skip_trial(self, data: StepData, target: Array, use_Q2: bool, mpc_kw: dict,
+                    schedule: StageSchedule | None) -> tuple[SolveRecord, str]:
+        """(22) with ``r`` = the skip's target, and why its plan does not prove the target
+        reachable (``""``: it does). Its plan is a witness that the target is reachable
+        under the governor's tightened bounds only if it meets them: then the target is
+        the minimiser of (20) and (20) need not be solved. The status alone proves
+        nothing."""
+        rec = self._update_and_solve(self.mpc, *data, target, use_Q2, **mpc_kw)
+        why = rec.message or rec.status.name
+        if rec.status in USABLE:
+            why = self._check_plan(*data, self.mpc.plan(), self.gov_limits, target, schedule)
+        return rec, why
+
+    def _solve_pair(self, data: StepData, y_d: Array, use_Q2: bool,
+                    stage_refs: Array | None, schedule: StageSchedule | None) -> PairOutcome:
         """(20) for ``r`` (or its exact skip), then (22) with it; ``y_d`` is the governor's
-        target (``y^d(k)``, or ``y^d(k+N)`` with preview).
-
-        Returns
-        -------
-        r, rec_g, rec_m, source, target, trial, mpc_ok
-            The reference, the governor's and the MPC's records, the QP whose plan is the
-            MPC's fallback (None: none), the skip's target, the skip trial's record and
-            whether (22)'s answer passed its checks.
-        """
+        target (``y^d(k)``, or ``y^d(k+N)`` with preview)."""
         m = self.mpc
-        data = (model, x, x_prev, tau_prev)
         mpc_kw = {} if stage_refs is None and schedule is None else {
             "stage_refs": stage_refs, "schedule": schedule}
         gov_kw = {} if schedule is None else {"schedule": schedule}
-        rec_m, mpc_ok, source = None, False, None
         trial = SolveRecord(status=SolveStatus.SKIPPED)
         target = self.unconstrained_reference(y_d) if self.skip_governor else None
         if target is not None and self._last_reachable:
-            # (22) with r = target. Its plan is a witness that the target is reachable under
-            # the governor's tightened bounds only if it meets them: then the target is the
-            # minimiser of (20) and (20) need not be solved. The status alone proves nothing.
-            rec = self._update_and_solve(m, *data, target, use_Q2, **mpc_kw)
-            why = rec.message or rec.status.name
-            if rec.status in USABLE:
-                why = self._check_plan(*data, m.plan(), self.gov_limits, target, schedule)
+            rec, why = self._skip_trial(data, target, use_Q2, mpc_kw, schedule)
             if not why:
-                r, rec_m, rec_g = target, rec, SolveRecord(status=SolveStatus.SKIPPED)
-                mpc_ok = True
                 if rec.status == SolveStatus.INACCURATE:  # tightened bounds imply the full
                     rec.note("inaccurate answer checked and used")
-            else:
-                trial = rec
-                trial.message = f"skip trial: target not shown reachable ({why})"
-        if rec_m is None:
-            rec_g = self._update_and_solve(self.governor, *data, y_d, **gov_kw)
-            r, rec_g, source = self.reachable_reference(rec_g, x, data, y_d, schedule)
-            rec_m = self._update_and_solve(m, *data, r, use_Q2, **mpc_kw)
-            mpc_ok = rec_m.status in USABLE and self._checked(rec_m, m, lambda: r,
-                                                              self.limits, data, schedule)
-        return r, rec_g, rec_m, source, target, trial, mpc_ok
+                return PairOutcome(target, SolveRecord(status=SolveStatus.SKIPPED), rec, trial,
+                                   None, target, True)
+            trial = rec
+            trial.message = f"skip trial: target not shown reachable ({why})"
+        rec_g = self._update_and_solve(self.governor, *data, y_d, **gov_kw)
+        gov = self.reachable_reference(rec_g, data, y_d, schedule)
+        r = gov.r
+        rec_m = self._update_and_solve(m, *data, r, use_Q2, **mpc_kw)
+        mpc_ok = rec_m.status in USABLE and self._checked(rec_m, m, lambda: r, self.limits,
+                                                          data, schedule)
+        return PairOutcome(r, gov.record, rec_m, trial, gov.source, target, mpc_ok)
+
+    def _solve_passes(self, k: int, data: StepData, y_d: Array, use_Q2: bool) -> PairOutcome:
+        """(20) and (22) at step ``k``: once, or with ``"predicted"`` scheduling once per
+        pass, each pass re-scheduled along the last one's plan (none after a pass whose
+        plan failed its checks)."""
+        y_goal, stage_refs = self.horizon_references(k) if self.preview else (y_d, None)
+        schedule = self.stage_schedule(data.model, data.x, data.x_prev)
+        passes = self.scheduling_iterations if schedule is not None else 1
+        pair = self._solve_pair(data, y_goal, use_Q2, stage_refs, schedule)
+        for _ in range(passes - 1):
+            if not pair.mpc_ok:
+                break
+            schedule = predicted_schedule(data.model, data.x, data.x_prev, self.mpc.plan(),
+                                          self.N, base=schedule)
+            pair = self._solve_pair(data, y_goal, use_Q2, stage_refs, schedule)
+        self.schedule = schedule
+        return pair
+
+    def _apply_plan(self, qp: QP, tau_prev: Array, rec: SolveRecord,
+                    what: str = "") -> AppliedInput | None:
+        """Eq. (23) with ``qp``'s plan, kept for the shifted-plan fallback; None (noted in
+        ``rec``, after ``what``) when its input leaves ``tau_max``."""
+        tmax = self.limits.tau_max
+        plan = qp.plan()
+        applied = apply_increment(tau_prev, plan[0], tmax)
+        if applied is None:
+            rec.note(what + _overshoot(tau_prev + plan[0], tmax))
+            return None
+        self.memory.store(plan)
+        return AppliedInput(applied[0], applied[1], qp.predicted_dnu(), False)
+
+    def _applied_input(self, pair: PairOutcome, tau_prev: Array) -> AppliedInput:
+        """The step's input: (22)'s plan when it passed its checks, else the governor's
+        (its fallback), else the shifted previous plan or ``tau(k-1)`` held (degraded);
+        the choice goes into the MPC's record."""
+        rec = pair.mpc
+        if pair.mpc_ok:
+            applied = self._apply_plan(self.mpc, tau_prev, rec)
+            if applied is not None:
+                rec.objective = self.mpc.objective()
+                return applied
+        if pair.source is not None:
+            rec.fallback = Fallback.GOVERNOR_PLAN
+            applied = self._apply_plan(pair.source, tau_prev, rec, "governor plan: ")
+            if applied is not None:
+                return applied
+        tau, clipped, rec.fallback = self.memory.fallback_input(tau_prev, self.limits.tau_max)
+        return AppliedInput(tau, clipped, None, rec.fallback == Fallback.HOLD)
 
     def step(self, k: int, t: float, x: Array, x_prev: Array, tau_prev: Array) -> ControlStep:
         """One pass of Algorithm 1's loop; see the class docstring."""
@@ -568,73 +670,31 @@ class VelocityFormMPC:
         self._steps += 1
         y_d = self.reference.at_step(k)
         _, use_Q2 = select_Q(y_d, self.reference.at_step(k - 1), self.weights)
-        if self.hold_model is not None:
-            # the QPs take B with the step's model (the sparse ones as a parameter)
-            self._input_model = self.hold_model if use_Q2 else self.vehicle
-            self._Bnu = self._Bnu_of[bool(use_Q2)]
+        self._select_input_model(use_Q2)
         model, far_from_singular = self._model(x)
-        y_goal, stage_refs = self.horizon_references(k) if self.preview else (y_d, None)
-        schedule = self.stage_schedule(model, x, x_prev)
-        passes = self.scheduling_iterations if schedule is not None else 1
-        m = self.mpc
-        mpc_ok = None
-        for _ in range(passes):
-            if mpc_ok is not None:
-                if not mpc_ok:
-                    break
-                schedule = predicted_schedule(model, x, x_prev, m.plan(),
-                                              self.N, base=schedule)
-            r, rec_g, rec_m, source, target, trial, mpc_ok = self._solve_pair(
-                model, x, x_prev, tau_prev, y_goal, use_Q2, stage_refs, schedule)
-        self.schedule = schedule
+        pair = self._solve_passes(k, StepData(model, x, x_prev, tau_prev), y_d, use_Q2)
         # a heuristic for the order of the solves only (exactness comes from the witness
         # check in `_solve_pair`), so a loose tolerance that absorbs solver accuracy is
         # right here
         # (np.allclose with rtol = 0 for finite r, target, at a fraction of its cost)
-        self._last_reachable = target is not None and bool(
-            np.max(np.abs(np.subtract(r, target))) <= 1e-4)
-        self.r_prev = r
+        self._last_reachable = pair.target is not None and bool(
+            np.max(np.abs(np.subtract(pair.r, pair.target))) <= 1e-4)
+        self.r_prev = pair.r
         ad = "" if far_from_singular else ad_message(model)
         if ad:
-            rec_m.note(ad)
-        tmax = self.limits.tau_max
-        applied = None
-        dnu = None
-        if mpc_ok:
-            plan = m.plan()
-            applied = apply_increment(tau_prev, plan[0], tmax)  # eq. (23)
-            if applied is None:
-                rec_m.note(_overshoot(tau_prev + plan[0], tmax))
-            else:
-                rec_m.objective = m.objective()
-                self.memory.store(plan)
-                dnu = m.predicted_dnu()
-        if applied is None and source is not None:
-            rec_m.fallback = Fallback.GOVERNOR_PLAN
-            governor_plan = source.plan()
-            applied = apply_increment(tau_prev, governor_plan[0], tmax)
-            if applied is None:
-                rec_m.note("governor plan: " + _overshoot(tau_prev + governor_plan[0], tmax))
-            else:
-                self.memory.store(governor_plan)
-                dnu = source.predicted_dnu()
-        degraded = False
-        if applied is None:
-            tau, clipped, rec_m.fallback = self.memory.fallback_input(tau_prev, tmax)
-            degraded = rec_m.fallback == Fallback.HOLD
-        else:
-            tau, clipped = applied
+            pair.mpc.note(ad)
+        applied = self._applied_input(pair, tau_prev)
         # the next step's "predicted" schedule follows this step's plan, if it made one
-        self._schedule_plan = (self.memory.plan.copy() if rec_m.fallback in
+        self._schedule_plan = (self.memory.plan.copy() if pair.mpc.fallback in
                                (Fallback.NONE, Fallback.GOVERNOR_PLAN) else None)
         return ControlStep(
-            tau=tau,
+            tau=applied.tau,
             desired=y_d,
-            reachable=np.asarray(r, dtype=float),
-            solves={"governor": rec_g, "mpc": rec_m, "mpc_trial": trial},
-            dnu=dnu,
-            degraded=degraded,
-            tau_clipped=clipped,
+            reachable=np.asarray(pair.r, dtype=float),
+            solves={"governor": pair.governor, "mpc": pair.mpc, "mpc_trial": pair.trial},
+            dnu=applied.dnu,
+            degraded=applied.degraded,
+            tau_clipped=applied.clipped,
         )
 
 

@@ -1,0 +1,143 @@
+"""What the proposed controller asks of its QPs and of the solver that solves them.
+
+`auvctl.controller.velocity_mpc.VelocityFormMPC` solves the same two QPs, the governor
+(20) and the MPC (22), in one of three ways: the stage-wise CVXPY problems
+(`auvctl.controller.velocity_form`), the same problems condensed
+(`auvctl.controller.condensed`) and solved through CVXPY, or the condensed ones handed to
+DAQP directly (`auvctl.controller.direct`, with the compiled kernels of
+`auvctl.controller.fast_kernel`). It sees them only through the interfaces here:
+
+- a `GovernorQP` and an `MPCQP` (each a `QP`: write the step's data with ``update``, then
+  read the answer the solver left: ``plan``, ``objective``...), grouped with the
+  workspace recovery in a `Formulation`;
+- a `QPSolver`: ``solve(problem, variables)`` gives a `SolveRecord`, where ``problem,
+  variables`` are `solve_args` of a QP.
+
+Nothing here imports CVXPY.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
+
+from auvctl.kinematics import Array
+
+if TYPE_CHECKING:
+    from auvctl.controller.base import SolveRecord
+    from auvctl.controller.condensed import DenseQP
+    from auvctl.controller.fast_kernel import ControllerKernels
+    from auvctl.controller.lpv import LPVModel, StageSchedule
+
+
+class StepData(NamedTuple):
+    """The measurements every QP of one control step is built from."""
+
+    #: eq. (16) at ``x(k)`` (with the step's input matrix)
+    model: LPVModel
+    #: ``x(k)``, (12,)
+    x: Array
+    #: ``x(k-1)``, (12,)
+    x_prev: Array
+    #: ``tau(k-1)``, (6,), N and N m
+    tau_prev: Array
+
+
+class QP(Protocol):
+    """One QP of the controller, in any formulation: its data are written by ``update``
+    (see `GovernorQP`, `MPCQP`), a `QPSolver` solves it, and these read the answer."""
+
+    @property
+    def problem(self) -> Any:
+        """The QP as a DPP CVXPY problem (a condensed QP builds it on first use)."""
+        ...
+
+    @property
+    def variables(self) -> list:
+        """The CVXPY variables whose values must be finite for a usable answer."""
+        ...
+
+    @property
+    def dense(self) -> DenseQP | None:
+        """The condensed QP's numbers, for a solver that takes them directly
+        (`QPSolver.takes_dense_qp`); None for the stage-wise CVXPY problems."""
+        ...
+
+    def plan(self) -> Array:
+        """The answer's ``Delta U``, (Nu, 6), N and N m."""
+        ...
+
+    def predicted_dnu(self) -> Array:
+        """The answer's ``Delta nu(k+j|k)``, ``j = 1..N``, (N, 6)."""
+        ...
+
+    def objective(self) -> float:
+        """The answer's cost."""
+        ...
+
+
+class GovernorQP(QP, Protocol):
+    """The reachable-reference problem (20), or its workspace recovery."""
+
+    def update(self, model: LPVModel, x: Array, x_prev: Array, tau_prev: Array,
+               y_d: Array, schedule: StageSchedule | None = None) -> None:
+        """Write one step's data: `StepData`, the target ``y_d`` (m, rad) and the stage
+        matrices (``"predicted"`` scheduling; None: eq. (16) frozen)."""
+        ...
+
+    def reference(self) -> Array:
+        """The answer's ``r(k)``, (6,), m and rad."""
+        ...
+
+
+class MPCQP(QP, Protocol):
+    """The velocity-form MPC (22) with ``r(k)`` fixed."""
+
+    def update(self, model: LPVModel, x: Array, x_prev: Array, tau_prev: Array, r: Array,
+               use_Q2: bool, stage_refs: Array | None = None,
+               schedule: StageSchedule | None = None) -> None:
+        """Write one step's data: `StepData`, ``r(k)``, Algorithm 1's choice of ``Q2``,
+        the preview's stage references and the stage matrices (None: none)."""
+        ...
+
+
+class Formulation(Protocol):
+    """The controller's QPs in one formulation."""
+
+    governor: GovernorQP
+    mpc: MPCQP
+    #: the governor when the workspace box is out of reach; None without a box
+    recovery: GovernorQP | None
+    #: whether `use_kernels` applies: numpy arithmetic of these QPs has compiled twins
+    has_kernels: bool
+
+    def use_kernels(self, kernels: ControllerKernels) -> None:
+        """Compute the governor's and the MPC's data with the compiled kernels."""
+        ...
+
+
+class QPSolver(Protocol):
+    """How the controller's QPs are solved (`auvctl.controller.solve.CvxpySolve`,
+    `auvctl.controller.direct.DirectDAQP`)."""
+
+    #: the solver's name (upper case): it picks the settings of a re-solve
+    solver: str
+    #: True: it takes a QP's `QP.dense` itself, else its CVXPY problem and variables
+    takes_dense_qp: bool
+
+    def __call__(self, problem: Any, variables: Any,
+                 options: dict[str, Any] | None = None) -> SolveRecord:
+        """Solve; never raises for a failing solve (the record says so). ``options``:
+        solver settings for this call only."""
+        ...
+
+    def use_kernels(self, kernels: ControllerKernels) -> None:
+        """Switch the solver's own arithmetic to the compiled kernels, where it has any."""
+        ...
+
+
+def solve_args(solve: QPSolver, qp: QP) -> tuple[Any, Any]:
+    """What ``solve`` takes for ``qp``: a direct solver the condensed QP's numbers (its
+    CVXPY problem is then never built), any other the CVXPY problem and variables."""
+    if solve.takes_dense_qp:
+        return qp.dense, None
+    return qp.problem, qp.variables
