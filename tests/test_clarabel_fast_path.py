@@ -81,6 +81,69 @@ def test_fast_path_gives_the_answers_of_problem_solve_bit_for_bit(overrides):
     assert fast_solves > 40
 
 
+@pytest.mark.parametrize("formulation", ["sparse", "condensed"])
+def test_cvxpys_compiled_program_is_the_layout_the_fast_path_reads(formulation):
+    """The fast path reads CVXPY's private compiled form of a problem (the solving chain,
+    the tensors of its ``ParamConeProg``, the cached Clarabel instance), which pyproject
+    pins below CVXPY's next minor version. When an upgrade moves it, this fails and says
+    what moved (`_ClarabelProgram._build` raises what ``build`` turns into a silent
+    ``problem.solve`` on every step), for every QP of the controller the fast path
+    takes: the governor, the MPC and the condensed workspace recovery (the sparse one,
+    whose box excess CVXPY maps through a nonnegativity reduction, keeps
+    ``problem.solve``). Every solve gives what ``problem.solve`` gives on a twin built
+    alike, bit for bit (the condensed governor, ill-conditioned for Clarabel, is at times
+    "almost solved" or failed: alike on both)."""
+    from auvctl.controller.condensed import CondensedFormulation
+    from auvctl.controller.factory import constraint_set, weights
+    from auvctl.controller.formulation import QPSpec
+    from auvctl.controller.lpv import lpv_model
+    from auvctl.controller.solve import _options_key
+    from auvctl.controller.velocity_form import SparseFormulation
+
+    s = load_scenario("case1_spiral").scenario
+    vehicle, Ts = load_vehicle(s.vehicle), s.simulation.Ts
+    limits = dataclasses.replace(constraint_set(s), box_lo=np.array([-16.0, -25.0, -np.inf]),
+                                 box_hi=np.array([16.0, 25.0, np.inf]))
+    spec = QPSpec(s.controller.N, s.controller.Nu, Ts * vehicle.M_inv, limits,
+                  limits.tightened(0.01), weights(s))
+    build = {"sparse": SparseFormulation.build, "condensed": CondensedFormulation.build}
+    fast_qps, slow_qps = build[formulation](spec), build[formulation](spec)
+    fast, slow = CvxpySolve(), CvxpySolve(fast_path=False)
+    names = ("governor", "mpc", "recovery")
+    expected = set(names) - ({"recovery"} if formulation == "sparse" else set())
+    read = set()
+    nu = np.array([0.3, -0.1, 0.1, 0.01, 0.02, -0.01])
+    for step in range(4):
+        x = np.r_[1.0 + 0.1 * step, -2.0, 3.0, 0.05, -0.1, 0.3, nu]
+        x_prev = x - Ts * np.r_[nu, np.zeros(6)]
+        model = lpv_model(vehicle, x, Ts)
+        y_d = x[:6] + np.r_[0.5, 0.5, 0.2, 0.0, 0.0, 0.0]
+        for qps in (fast_qps, slow_qps):
+            qps.governor.update(model, x, x_prev, np.zeros(6), y_d)
+            qps.mpc.update(model, x, x_prev, np.zeros(6), y_d, False)
+            qps.recovery.update(model, x, x_prev, np.zeros(6), y_d)
+        for name in names:
+            a, b = getattr(fast_qps, name), getattr(slow_qps, name)
+            ra, rb = fast(a.problem, a.variables), slow(b.problem, b.variables)
+            assert (ra.status, ra.iterations, ra.message) == (
+                rb.status, rb.iterations, rb.message), name
+            for va, vb in zip(a.problem.variables(), b.problem.variables(), strict=True):
+                np.testing.assert_array_equal(va.value, vb.value, err_msg=name)
+            assert a.problem.status == b.problem.status, name
+            if name in expected and name not in read and ra.status != SolveStatus.ERROR:
+                # compiled (a failed solve builds no program): its layout must be readable
+                program = _ClarabelProgram._build(a.problem, fast.options,
+                                                  _options_key(fast.options))
+                assert isinstance(program, _ClarabelProgram), (
+                    f"cvxpy {cp.__version__}: the {name} QP's compiled program is not one "
+                    "auvctl.controller.solve reproduces")
+                read.add(name)
+    assert read == expected
+    for name in names:  # and the fast solves went through the program (or, refused, not)
+        program = getattr(fast_qps, name).problem._auvctl_clarabel
+        assert isinstance(program, _ClarabelProgram) == (name in expected), name
+
+
 def _log_arrays(res) -> dict[str, np.ndarray]:
     """Every array of a SimulationResult but the wall times, by name."""
     out = {}

@@ -35,7 +35,7 @@ if TYPE_CHECKING:
     import cvxpy as cp
 
     from auvctl.controller.fast_kernel import ControllerKernels
-    from auvctl.controller.velocity_mpc import MPCWeights, VelocityMPCOptions
+    from auvctl.controller.formulation import QPSpec
 
 
 def _chol_upper(H: Array) -> Array:
@@ -694,19 +694,16 @@ class CondensedFormulation:
     has_kernels: ClassVar[bool] = True
 
     @classmethod
-    def build(cls, N: int, Nu: int, Bnu: Array, limits: ConstraintSet,
-              gov_limits: ConstraintSet, weights: MPCWeights,
-              options: VelocityMPCOptions) -> CondensedFormulation:
-        """The QPs for horizons ``N``, ``Nu``, ``B = [0; Bnu]`` (``Bnu = Ts M^-1``), the
-        MPC's ``limits`` and the governor's tightened ``gov_limits``. The condensed QPs
-        take preview, the stage matrices and the step's ``B`` in each ``update``: nothing
-        of ``options`` changes them."""
-        pred = CondensedPrediction(N, Nu, Bnu, limits.tau_max)
-        governor = CondensedGovernor(N, Nu, Bnu, gov_limits, weights.P, pred=pred)
-        mpc = CondensedMPC(N, Nu, Bnu, limits, weights.Q1, weights.Q2, weights.R, pred=pred)
-        recovery = (CondensedWorkspaceRecovery(N, Nu, Bnu, gov_limits, weights.P)
-                    if limits.boxed else None)
-        return cls(governor, mpc, recovery)
+    def build(cls, spec: QPSpec) -> CondensedFormulation:
+        """The QPs of ``spec``. They take preview's references, the stage matrices and
+        the step's ``B`` in each ``update``: the flags of ``spec`` do not change them."""
+        N, Nu, Bnu, w = spec.N, spec.Nu, spec.Bnu, spec.weights
+        pred = CondensedPrediction(N, Nu, Bnu, spec.limits.tau_max)
+        return cls(
+            governor=CondensedGovernor(N, Nu, Bnu, spec.gov_limits, w.P, pred=pred),
+            mpc=CondensedMPC(N, Nu, Bnu, spec.limits, w.Q1, w.Q2, w.R, pred=pred),
+            recovery=(CondensedWorkspaceRecovery(N, Nu, Bnu, spec.gov_limits, w.P)
+                      if spec.limits.boxed else None))
 
     def use_kernels(self, kernels: ControllerKernels) -> None:
         """The shared frozen-model prediction and both QPs' data through the kernels."""

@@ -18,15 +18,39 @@ Nothing here imports CVXPY.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
 
 from auvctl.kinematics import Array
 
 if TYPE_CHECKING:
-    from auvctl.controller.base import SolveRecord
+    from auvctl.controller.base import ConstraintSet, SolveRecord
     from auvctl.controller.condensed import DenseQP
     from auvctl.controller.fast_kernel import ControllerKernels
     from auvctl.controller.lpv import LPVModel, StageSchedule
+    from auvctl.controller.velocity_mpc import MPCWeights
+
+
+@dataclass(frozen=True)
+class QPSpec:
+    """What the controller's QPs are built from, in any formulation."""
+
+    #: prediction and control horizons
+    N: int
+    Nu: int
+    #: ``Ts M^-1``, the block of ``B = [0; Bnu]`` (6, 6)
+    Bnu: Array
+    #: the MPC's bounds, and the governor's (tightened)
+    limits: ConstraintSet
+    gov_limits: ConstraintSet
+    weights: MPCWeights
+    #: (22)'s stage cost against the preview's references (``controller.preview``)
+    preview: bool = False
+    #: stage matrices per row (``controller.scheduling = "predicted"``)
+    scheduled: bool = False
+    #: ``B`` changes between steps (a hold model): the sparse problems carry it as a
+    #: parameter (the condensed ones take each step's anyway)
+    variable_b: bool = False
 
 
 class StepData(NamedTuple):
@@ -76,12 +100,26 @@ class QP(Protocol):
 
 
 class GovernorQP(QP, Protocol):
-    """The reachable-reference problem (20), or its workspace recovery."""
+    """The reachable-reference problem (20)."""
 
     def update(self, model: LPVModel, x: Array, x_prev: Array, tau_prev: Array,
                y_d: Array, schedule: StageSchedule | None = None) -> None:
         """Write one step's data: `StepData`, the target ``y_d`` (m, rad) and the stage
         matrices (``"predicted"`` scheduling; None: eq. (16) frozen)."""
+        ...
+
+    def reference(self) -> Array:
+        """The answer's ``r(k)``, (6,), m and rad."""
+        ...
+
+
+class RecoveryQP(QP, Protocol):
+    """The governor when the workspace box is out of reach within the horizon (then (20)
+    is infeasible): the box a soft constraint, the model always frozen."""
+
+    def update(self, model: LPVModel, x: Array, x_prev: Array, tau_prev: Array,
+               y_d: Array) -> None:
+        """Write one step's data: `StepData` and the target ``y_d`` (m, rad)."""
         ...
 
     def reference(self) -> Array:
@@ -105,8 +143,8 @@ class Formulation(Protocol):
 
     governor: GovernorQP
     mpc: MPCQP
-    #: the governor when the workspace box is out of reach; None without a box
-    recovery: GovernorQP | None
+    #: None without a workspace box
+    recovery: RecoveryQP | None
     #: whether `use_kernels` applies: numpy arithmetic of these QPs has compiled twins
     has_kernels: bool
 

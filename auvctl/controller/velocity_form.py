@@ -28,7 +28,7 @@ from auvctl.kinematics import Array
 
 if TYPE_CHECKING:
     from auvctl.controller.fast_kernel import ControllerKernels
-    from auvctl.controller.velocity_mpc import MPCWeights, VelocityMPCOptions
+    from auvctl.controller.formulation import QPSpec
 
 
 class VelocityFormPrediction:
@@ -525,23 +525,17 @@ class SparseFormulation:
     has_kernels: ClassVar[bool] = False
 
     @classmethod
-    def build(cls, N: int, Nu: int, Bnu: Array, limits: ConstraintSet,
-              gov_limits: ConstraintSet, weights: MPCWeights,
-              options: VelocityMPCOptions) -> SparseFormulation:
-        """The problems for horizons ``N``, ``Nu``, ``B = [0; Bnu]`` (``Bnu = Ts M^-1``),
-        the MPC's ``limits`` and the governor's tightened ``gov_limits``: with preview and
-        the stage matrices as ``options`` asks, and ``B`` a parameter (written from each
-        step's model) only with a hold model. The recovery is compiled on its first use."""
-        scheduled = options.scheduling == "predicted"
-        variable_b = options.hold_model is not None
-        governor = ReachableReferenceProblem(N, Nu, Bnu, gov_limits, weights.P,
-                                             scheduled=scheduled, variable_b=variable_b)
-        mpc = VelocityMPCProblem(N, Nu, Bnu, limits, weights.Q1, weights.Q2, weights.R,
-                                 preview=options.preview, scheduled=scheduled,
-                                 variable_b=variable_b)
-        recovery = (WorkspaceRecoveryProblem(N, Nu, Bnu, gov_limits, weights.P,
-                                             variable_b=variable_b)
-                    if limits.boxed else None)
+    def build(cls, spec: QPSpec) -> SparseFormulation:
+        """The problems of ``spec`` (the recovery is compiled on its first solve)."""
+        w, flags = spec.weights, {"scheduled": spec.scheduled, "variable_b": spec.variable_b}
+        governor = ReachableReferenceProblem(spec.N, spec.Nu, spec.Bnu, spec.gov_limits, w.P,
+                                             **flags)
+        mpc = VelocityMPCProblem(spec.N, spec.Nu, spec.Bnu, spec.limits, w.Q1, w.Q2, w.R,
+                                 preview=spec.preview, **flags)
+        recovery = None
+        if spec.limits.boxed:
+            recovery = WorkspaceRecoveryProblem(spec.N, spec.Nu, spec.Bnu, spec.gov_limits,
+                                                w.P, variable_b=spec.variable_b)
         return cls(governor, mpc, recovery)
 
     def use_kernels(self, kernels: ControllerKernels) -> None:

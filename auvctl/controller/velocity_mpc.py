@@ -34,7 +34,14 @@ from auvctl.controller.base import (
     apply_increment,
 )
 from auvctl.controller.condensed import CondensedFormulation
-from auvctl.controller.formulation import QP, Formulation, QPSolver, StepData, solve_args
+from auvctl.controller.formulation import (
+    QP,
+    Formulation,
+    QPSolver,
+    QPSpec,
+    StepData,
+    solve_args,
+)
 from auvctl.controller.lpv import (
     StageSchedule,
     ad_message,
@@ -274,18 +281,14 @@ class VelocityMPCOptions:
             raise ValueError(f"unknown formulation {self.formulation!r}")
 
 
-def build_formulation(N: int, Nu: int, Bnu: Array, limits: ConstraintSet,
-                      gov_limits: ConstraintSet, weights: MPCWeights,
-                      options: VelocityMPCOptions) -> Formulation:
-    """The QPs of ``options.formulation`` (see `CondensedFormulation.build`)."""
-    if options.formulation == "condensed":
-        build = CondensedFormulation.build
-    else:
-        # the CVXPY problems: they load CVXPY (the condensed ones only if solved by it)
-        from auvctl.controller.velocity_form import SparseFormulation
+def build_formulation(name: str, spec: QPSpec) -> Formulation:
+    """The QPs of ``spec`` in formulation ``name`` (`VelocityMPCOptions.formulation`)."""
+    if name == "condensed":
+        return CondensedFormulation.build(spec)
+    # the CVXPY problems: they load CVXPY (the condensed ones only if solved by it)
+    from auvctl.controller.velocity_form import SparseFormulation
 
-        build = SparseFormulation.build
-    return build(N, Nu, Bnu, limits, gov_limits, weights, options)
+    return SparseFormulation.build(spec)
 
 
 @dataclass
@@ -387,8 +390,10 @@ class VelocityFormMPC:
         self.scheduling_iterations = int(options.scheduling_iterations)
         self.skip_governor = options.skip_governor
         self.formulation = options.formulation
-        self.qps = build_formulation(N, Nu, self._Bnu, limits, self.gov_limits, weights,
-                                     options)
+        self.qps = build_formulation(options.formulation, QPSpec(
+            N, Nu, self._Bnu, limits, self.gov_limits, weights, preview=self.preview,
+            scheduled=self.scheduling == "predicted",
+            variable_b=options.hold_model is not None))
         # (20) when the box is out of reach (None without a box; compiled on first use)
         self.governor, self.mpc, self.recovery = (self.qps.governor, self.qps.mpc,
                                                   self.qps.recovery)
