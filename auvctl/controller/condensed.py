@@ -188,9 +188,8 @@ def _dense_problem_type() -> type:
     class DenseProblem(PreparedProblem):
         """`DenseQP.problem`: a `PreparedProblem` whose Parameters are the QP's."""
 
-        def __init__(self, qp: DenseQP, *args: Any) -> None:
-            super().__init__(*args)
-            self.dense_qp = qp
+        #: set once built (CVXPY copies a problem by its constructor's arguments)
+        dense_qp: DenseQP
 
         def prepare_solve(self) -> None:
             self.dense_qp.load_parameters()
@@ -215,7 +214,9 @@ def _dense_problem(qp: DenseQP) -> cp.Problem:
         qp.E = cp.Parameter((m_eq, n), name="E")
         qp.e = cp.Parameter(m_eq, name="e")
         cons.append(qp.E @ qp.u == qp.e)
-    return _dense_problem_type()(qp, cp.Minimize(cp.sum_squares(qp.W @ qp.u + qp.w)), cons)
+    problem = _dense_problem_type()(cp.Minimize(cp.sum_squares(qp.W @ qp.u + qp.w)), cons)
+    problem.dense_qp = qp
+    return problem
 
 
 #: the lower bound of a two-sided row that has none (DAQP's infinity)

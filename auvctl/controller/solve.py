@@ -302,7 +302,7 @@ def _fast_program(problem: cp.Problem) -> _ClarabelProgram | None:
 def _may_build(problem: cp.Problem) -> bool:
     """Whether to try a `_ClarabelProgram` for ``problem``: not yet tried, ``solve`` the
     plain one (or one that only prepares the Parameters, `PreparedProblem`)."""
-    if getattr(problem, "_auvctl_clarabel", _UNBUILT) is not _UNBUILT:
+    if getattr(problem, "_auvctl_clarabel", _UNBUILT) is not _UNBUILT:  # as `_fast_program`
         program = problem._auvctl_clarabel
         # tried and refused (None) stays refused; a stale one (recompiled) is rebuilt
         if program is None or problem._cache.param_prog is program.prog:
