@@ -15,6 +15,9 @@ keeps every constraint row short (stage-wise sparse) for the solver.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, ClassVar
+
 import cvxpy as cp
 import numpy as np
 
@@ -22,6 +25,10 @@ from auvctl.controller.base import ConstraintSet
 from auvctl.controller.lpv import LPVModel, StageSchedule, free_response
 from auvctl.controller.solve import set_parameter
 from auvctl.kinematics import Array
+
+if TYPE_CHECKING:
+    from auvctl.controller.fast_kernel import ControllerKernels
+    from auvctl.controller.formulation import QPSpec
 
 
 class VelocityFormPrediction:
@@ -259,6 +266,9 @@ class ReachableReferenceProblem:
     of the horizon (the problem is the same).
     """
 
+    #: no condensed numbers: a direct solver cannot take it
+    dense = None
+
     def __init__(self, N: int, Nu: int, Bnu: Array, limits: ConstraintSet, P: Array,
                  eps: float = 1e-8, scheduled: bool = False, variable_b: bool = False):
         self.prediction = pred = VelocityFormPrediction(N, Nu, Bnu, limits, scheduled,
@@ -352,6 +362,7 @@ class WorkspaceRecoveryProblem:
         self.problem = cp.Problem(cp.Minimize(objective), cons)
         self._y_d = np.zeros(6)
 
+    dense = None
     update = ReachableReferenceProblem.update
     reference = ReachableReferenceProblem.reference
     objective = ReachableReferenceProblem.objective
@@ -411,6 +422,9 @@ class VelocityMPCProblem:
     feasible; the fallbacks (`PlanMemory`) cover what is left. The test suite checks the
     nominal statement at logged states and that the QPs of the next logged state solve.
     """
+
+    #: no condensed numbers: a direct solver cannot take it
+    dense = None
 
     def __init__(self, N: int, Nu: int, Bnu: Array, limits: ConstraintSet, Q1: Array,
                  Q2: Array, R: Array, preview: bool = False, scheduled: bool = False,
@@ -499,3 +513,33 @@ class VelocityMPCProblem:
     @property
     def variables(self) -> list[cp.Variable]:
         return [self.prediction.dtau_vec]
+
+
+@dataclass(frozen=True)
+class SparseFormulation:
+    """The controller's QPs as the stage-wise CVXPY problems of this module
+    (`auvctl.controller.formulation.Formulation`)."""
+
+    governor: ReachableReferenceProblem
+    mpc: VelocityMPCProblem
+    recovery: WorkspaceRecoveryProblem | None
+    #: CVXPY builds their data: no numpy arithmetic with compiled twins
+    has_kernels: ClassVar[bool] = False
+
+    @classmethod
+    def build(cls, spec: QPSpec) -> SparseFormulation:
+        """The problems of ``spec`` (the recovery is compiled on its first solve)."""
+        w, flags = spec.weights, {"scheduled": spec.scheduled, "variable_b": spec.variable_b}
+        governor = ReachableReferenceProblem(spec.N, spec.Nu, spec.Bnu, spec.gov_limits, w.P,
+                                             **flags)
+        mpc = VelocityMPCProblem(spec.N, spec.Nu, spec.Bnu, spec.limits, w.Q1, w.Q2, w.R,
+                                 preview=spec.preview, **flags)
+        recovery = None
+        if spec.limits.boxed:
+            recovery = WorkspaceRecoveryProblem(spec.N, spec.Nu, spec.Bnu, spec.gov_limits,
+                                                w.P, variable_b=spec.variable_b)
+        return cls(governor, mpc, recovery)
+
+    def use_kernels(self, kernels: ControllerKernels) -> None:
+        """Refused: the compiled kernels are the condensed QPs' (`has_kernels`)."""
+        raise TypeError("the sparse formulation has no compiled kernels")
