@@ -17,9 +17,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from pydantic import NonNegativeFloat, PositiveFloat
 from scipy.linalg import expm
 
 from auvctl.kinematics import Array, rotation_zyx
+from auvctl.validation import StrictModel, Vec3
 
 
 @dataclass(frozen=True)
@@ -185,3 +187,40 @@ def current_body(eta: Array, current_ned: Array) -> Array:
     out = np.zeros(6)
     out[:3] = rotation_zyx(eta[3], eta[4], eta[5]).T @ current_ned
     return out
+
+
+# --- the scenario's [disturbance] section: current and waves ---------------------------
+
+
+class CurrentSettings(StrictModel):
+    """Constant, irrotational ocean current."""
+
+    enabled: bool = True
+    velocity_ned: Vec3 = [0.2, 0.15, 0.1]
+    """Earth-frame current ``v_c``, m/s."""
+
+
+class WaveSettings(StrictModel):
+    """Wave model, eqs. (10)-(11); the defaults are the paper's (`PAPER_WAVES`)."""
+
+    enabled: bool = True
+    independent: bool = PAPER_WAVES.independent
+    """One signal for all six DoFs (the paper) or six independent signals."""
+    xi: PositiveFloat = PAPER_WAVES.xi
+    omega_e: PositiveFloat = PAPER_WAVES.omega_e
+    """rad/s"""
+    K_w: NonNegativeFloat = PAPER_WAVES.K_w
+    sigma: NonNegativeFloat = PAPER_WAVES.sigma
+    d_max: NonNegativeFloat = PAPER_WAVES.d_max
+    """Bound of the Wiener bias, N and N m."""
+
+    def parameters(self) -> WaveParameters:
+        """The settings as the wave model takes them."""
+        return WaveParameters(**self.model_dump(exclude={"enabled"}))
+
+
+class DisturbanceSettings(StrictModel):
+    """Ocean disturbances."""
+
+    current: CurrentSettings = CurrentSettings()
+    waves: WaveSettings = WaveSettings()

@@ -12,8 +12,8 @@ from typing import Any
 
 import numpy as np
 
+from auvctl.controller.settings import workspace_bounds
 from auvctl.kinematics import ETA_COLUMNS, wrap_angle
-from auvctl.scenario import workspace_bounds
 from auvctl.simulator import SimulationResult
 
 #: the final stretch of a run over which the docking error is averaged, s

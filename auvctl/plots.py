@@ -27,8 +27,8 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Rectangle
 
+from auvctl.controller.settings import workspace_bounds
 from auvctl.kinematics import wrap_angle
-from auvctl.scenario import workspace_bounds
 from auvctl.simulator import SimulationResult
 
 #: Figure names, in the order `render_figures` writes them (file name ``<name>.<fmt>``).

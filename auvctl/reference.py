@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Annotated, Literal, Protocol
 
 import numpy as np
+from pydantic import Field, PositiveFloat, model_validator
 
 from auvctl.kinematics import Array
+from auvctl.validation import StrictModel, Vec3, Vec6
 
 
 class Trajectory(Protocol):
@@ -227,3 +229,58 @@ def redirect(position: Array, docking: Docking, k: int, Ts: float) -> Reference:
     """
     start = np.concatenate((np.asarray(position, dtype=float), docking.pose[3:]))
     return Reference(Hold(start, k * Ts), Ts, docking)
+
+
+# --- the scenario's [reference] section: which trajectory, and the docking after it ------
+
+PI_6 = math.pi / 6
+
+
+class DockingSettings(StrictModel):
+    """Docking transition, eqs. (18)-(19)."""
+
+    pose: Vec6
+    """Docking pose ``y_s^d``, m and rad."""
+    speed: PositiveFloat = 0.15
+    """Resultant transition speed ``U_s``, m/s."""
+
+
+class SpiralReference(StrictModel):
+    """Helix of eq. (26)."""
+
+    type: Literal["spiral"]
+    radius: PositiveFloat = 10.0
+    """m"""
+    omega: float = 0.03
+    """rad/s"""
+    climb_rate: float = -0.5
+    """dz/dt in m/s (NED: negative climbs)."""
+    t_end: PositiveFloat = 350.0
+    """End of the spiral, s."""
+    center: Vec3 = [0.0, 0.0, 0.0]
+    """m"""
+    attitude: Vec3 = [0.0, 0.0, PI_6]
+    """``(phi, theta, psi)`` in rad."""
+    docking: DockingSettings | None = None
+
+
+class WaypointReference(StrictModel):
+    """Straight lines through waypoints at constant speed, then the last point held."""
+
+    type: Literal["waypoints"]
+    points: Annotated[list[Vec3], Field(min_length=2)]
+    """Waypoints in m (NED)."""
+    speed: PositiveFloat = 0.25
+    """Speed along the lines, m/s."""
+    attitude: Vec3 = [0.0, 0.0, 0.0]
+    """``(phi, theta, psi)`` in rad."""
+    docking: DockingSettings | None = None
+
+    @model_validator(mode="after")
+    def _has_length(self) -> WaypointReference:
+        if np.linalg.norm(np.diff(np.asarray(self.points), axis=0), axis=1).sum() <= 0:
+            raise ValueError("waypoints must not all coincide")
+        return self
+
+
+ReferenceSettings = Annotated[SpiralReference | WaypointReference, Field(discriminator="type")]

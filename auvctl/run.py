@@ -14,8 +14,8 @@ from auvctl.environment import WaveModel
 from auvctl.errors import InputError, Problem
 from auvctl.estimator.base import Estimator
 from auvctl.jit import kernels_from
-from auvctl.reference import Docking, Reference, Spiral, Waypoints
-from auvctl.scenario import LoadedScenario, Scenario, SpiralReference, observer_metadata
+from auvctl.reference import Docking, Reference, Spiral, SpiralReference, Waypoints
+from auvctl.scenario import LoadedScenario, Scenario, observer_metadata
 from auvctl.sensors import MeasurementModel, measurement_rng
 from auvctl.simulator import COMPILE_AFTER, Plant, SimulationResult, StepCallback, simulate
 from auvctl.stiffness import WAVE_SIGMAS, restoring_bound, stable_substeps, stiffest_rate

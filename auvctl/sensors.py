@@ -12,9 +12,13 @@ else in the run (the waves draw from the root stream, ``default_rng(seed)``).
 
 from __future__ import annotations
 
+from typing import Literal
+
 import numpy as np
+from pydantic import NonNegativeFloat, model_validator
 
 from auvctl.kinematics import Array
+from auvctl.validation import KeyedValueError, NonNegativeVec6, StrictModel, Vec6
 
 #: Reference sensor profiles, noise standard deviations ``(eta, nu)``: m, m, m, rad, rad,
 #: rad and m/s x3, rad/s x3. "S1" (SPEC §8): position 2/2/1 cm, attitude 0.2 deg,
@@ -68,3 +72,49 @@ class MeasurementModel:
             True ``[eta; nu]``, m, rad, m/s, rad/s.
         """
         return x + self.bias + self.noise_std * self.rng.standard_normal(12)
+
+
+# --- the scenario's [measurement] section ----------------------------------------------
+
+
+class MeasurementSettings(StrictModel):
+    """Sensors between the plant and the controller (default off: the controller gets the
+    true state). ``z = x + bias + noise_scale * noise_std * n``, ``n`` white, N(0, I)."""
+
+    enabled: bool = False
+    profile: Literal["S1"] | None = None
+    """A reference sensor profile for the noise (`auvctl.sensors.SENSOR_PROFILES`), instead
+    of ``noise_std_eta`` and ``noise_std_nu``."""
+    noise_scale: NonNegativeFloat = 1.0
+    """Multiplies the noise standard deviations (the profile's or the given ones), e.g.
+    0.5 or 2 for half or twice S1. The bias is not scaled."""
+    noise_std_eta: NonNegativeVec6 | None = None
+    """Noise standard deviation of ``eta``, m, m, m, rad, rad, rad (default: none)."""
+    noise_std_nu: NonNegativeVec6 | None = None
+    """Noise standard deviation of ``nu``, m/s x3, rad/s x3 (default: none)."""
+    bias_eta: Vec6 = [0.0] * 6
+    """Constant bias of the measured ``eta``, m and rad."""
+    bias_nu: Vec6 = [0.0] * 6
+    """Constant bias of the measured ``nu``, m/s and rad/s."""
+
+    @model_validator(mode="after")
+    def _profile_or_values(self) -> MeasurementSettings:
+        if self.profile is not None:
+            for key in ("noise_std_eta", "noise_std_nu"):
+                if getattr(self, key) is not None:
+                    raise KeyedValueError(key, f"give either profile = {self.profile!r} or "
+                                               "noise_std_eta / noise_std_nu, not both")
+        return self
+
+    def noise_std(self) -> np.ndarray:
+        """Standard deviation per component of ``[eta; nu]`` (12,), with ``noise_scale``."""
+        if self.profile is not None:
+            eta, nu = SENSOR_PROFILES[self.profile]
+        else:
+            eta = self.noise_std_eta or [0.0] * 6
+            nu = self.noise_std_nu or [0.0] * 6
+        return self.noise_scale * np.concatenate((eta, nu)).astype(float)
+
+    def bias(self) -> np.ndarray:
+        """Constant bias per component of ``[eta; nu]`` (12,)."""
+        return np.concatenate((self.bias_eta, self.bias_nu)).astype(float)

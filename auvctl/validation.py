@@ -5,9 +5,9 @@ from __future__ import annotations
 import re
 import tomllib
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Annotated, Any, TypeVar
 
-from pydantic import BaseModel, ConfigDict, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, NonNegativeFloat, PositiveFloat, ValidationError
 
 from auvctl.errors import InputError, Problem
 
@@ -20,6 +20,14 @@ class StrictModel(BaseModel):
     ``5.0`` not a count; an integer is still accepted where a real number is expected)."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True, strict=True)
+
+
+#: fixed-length vectors of the settings files (positions, poses, per-DoF values)
+Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+Vec6 = Annotated[list[float], Field(min_length=6, max_length=6)]
+PositiveVec3 = Annotated[list[PositiveFloat], Field(min_length=3, max_length=3)]
+PositiveVec6 = Annotated[list[PositiveFloat], Field(min_length=6, max_length=6)]
+NonNegativeVec6 = Annotated[list[NonNegativeFloat], Field(min_length=6, max_length=6)]
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:

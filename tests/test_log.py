@@ -16,10 +16,11 @@ import pytest
 import auvctl.log as log_module
 from auvctl import __version__
 from auvctl.controller.base import Fallback, SolveStatus
+from auvctl.controller.settings import ControllerSettings
 from auvctl.errors import InputError
 from auvctl.log import SCHEMA_VERSION, read_log, write_log
 from auvctl.run import run_scenario
-from auvctl.scenario import ControllerSettings, load_scenario, scenario_from_text
+from auvctl.scenario import load_scenario, scenario_from_text
 from auvctl.simulator import SOLVER_FIELDS
 
 DURATION, TS = 2.0, 0.1

@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 import tomli_w
 
+from auvctl.controller.settings import weight_matrix
 from auvctl.errors import InputError
 from auvctl.scenario import (
     load_scenario,
     scenario_dir,
     scenario_from_text,
     shipped_scenarios,
-    weight_matrix,
 )
 
 SHIPPED = ("case1_baseline", "case1_spiral", "case1_preview", "case2_test1", "case2_test2")

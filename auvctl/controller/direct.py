@@ -230,7 +230,7 @@ def _rejected_daqp_options(options: tuple[tuple[str, Any], ...]) -> str | None:
 
 def check_daqp(s: Scenario, source: str) -> None:
     """Refuse, before a run starts, a direct interface whose DAQP is missing or rejects
-    ``solver.options`` (the counterpart of `auvctl.controller.solve.check_solver`).
+    ``solver.options`` (the counterpart of `auvctl.controller.solve.check_cvxpy_solver`).
 
     Raises
     ------

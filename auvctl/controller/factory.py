@@ -5,10 +5,12 @@ from __future__ import annotations
 import numpy as np
 
 from auvctl.controller.base import ConstraintSet, Controller
+from auvctl.controller.settings import weight_matrix, workspace_bounds
+from auvctl.controller.solvers import solves_directly
 from auvctl.controller.velocity_mpc import KERNELS_AFTER, MPCWeights, VelocityFormMPC
 from auvctl.jit import kernels_from
 from auvctl.reference import Reference
-from auvctl.scenario import Scenario, weight_matrix, workspace_bounds
+from auvctl.scenario import Scenario
 from auvctl.vehicle import Vehicle
 
 
@@ -75,7 +77,7 @@ def build_controller(s: Scenario, vehicle: Vehicle, reference: Reference) -> Con
 def check_solver(s: Scenario, source: str) -> None:
     """Refuse, before a run starts, solver settings that would fail on every step: DAQP
     for the direct interface (`auvctl.controller.direct.check_daqp`, without CVXPY), else
-    the CVXPY solver and its options (`auvctl.controller.solve.check_solver`).
+    the CVXPY solver and its options (`auvctl.controller.solve.check_cvxpy_solver`).
 
     Raises
     ------
@@ -83,11 +85,11 @@ def check_solver(s: Scenario, source: str) -> None:
         Naming the ``solver`` key at fault.
     """
     if s.solver.interface == "direct":
-        from auvctl.controller.direct import check_daqp
+        if solves_directly(s.controller.type, s.solver.interface):
+            from auvctl.controller.direct import check_daqp
 
-        if s.controller.type != "baseline":
             check_daqp(s, source)
         return  # the baseline stays on the default solver under the preset
-    from auvctl.controller.solve import check_solver as check_cvxpy_solver
+    from auvctl.controller.solve import check_cvxpy_solver
 
     check_cvxpy_solver(s, source)

@@ -88,7 +88,7 @@ def _rejected_options(name: str, options: tuple[tuple[str, Any], ...]) -> str | 
     return None
 
 
-def check_solver(s: Scenario, source: str) -> None:
+def check_cvxpy_solver(s: Scenario, source: str) -> None:
     """Refuse, before a run starts, a ``[solver]`` that would fail on every step: a name
     that is not an installed CVXPY solver for QPs, or options the solver rejects on a
     trivial QP. (The schema only checks the settings' form; this asks the solvers.)

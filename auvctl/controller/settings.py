@@ -1,0 +1,289 @@
+"""Settings of the controller's sections of a scenario: ``[controller]`` (the MPC's horizons
+and weights, Table II), ``[limits]`` (input and state bounds), ``[workspace]`` (the box of
+the reachable reference) and ``[solver]`` (which QP solver, formulation and interface; the
+rules of what combines are `auvctl.controller.solvers`).
+
+Nothing here loads CVXPY or a solver: `auvctl.controller.factory` builds the controller
+from these settings and asks the solvers whether they take them.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from pydantic import (
+    Discriminator,
+    Field,
+    PositiveFloat,
+    PositiveInt,
+    Tag,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
+
+from auvctl.controller.solvers import (
+    DEFAULT_FORMULATION,
+    DEFAULT_INTERFACE,
+    DEFAULT_SOLVER,
+    SOLVER_PRESETS,
+    Formulation,
+    Interface,
+    PresetName,
+    direct_interface_needs,
+    has_direct_interface,
+)
+from auvctl.validation import KeyedValueError, PositiveVec3, PositiveVec6, StrictModel, Vec6
+from auvctl.vehicle import Vehicle, scale_vehicle
+
+
+def _weight_form(value: Any) -> str:
+    """Which form of `Weight` a value is written in, from its shape alone (a list of lists
+    is a matrix), so that a bad entry is reported for that form only, at its index."""
+    if isinstance(value, list):
+        return "matrix" if value and all(isinstance(r, list) for r in value) else "diagonal"
+    return "scalar"
+
+
+#: A weight matrix: a scalar (times I), a diagonal of six entries, or a full 6x6 matrix.
+Weight = Annotated[
+    Annotated[float, Tag("scalar")]
+    | Annotated[Vec6, Tag("diagonal")]
+    | Annotated[list[Vec6], Field(min_length=6, max_length=6), Tag("matrix")],
+    Discriminator(_weight_form),
+]
+
+
+def weight_matrix(w: Weight) -> np.ndarray:
+    """A scenario weight as a 6x6 matrix."""
+    a = np.asarray(w, dtype=float)
+    if a.ndim == 0:
+        return float(a) * np.eye(6)
+    if a.ndim == 1:
+        return np.diag(a)
+    return 0.5 * (a + a.T)
+
+
+def _check_weight(w: Weight, *, definite: bool) -> Weight:
+    M = weight_matrix(w)
+    a = np.asarray(w, dtype=float)
+    if a.ndim == 2 and not np.allclose(a, a.T, atol=1e-9 * max(1.0, np.abs(a).max())):
+        raise ValueError("weight matrix must be symmetric")
+    eig = np.linalg.eigvalsh(M).min()
+    if definite and eig <= 0:
+        raise ValueError(f"weight must be positive definite (smallest eigenvalue {eig:.4g})")
+    if not definite and eig < 0:
+        raise ValueError(f"weight must not be negative (smallest eigenvalue {eig:.4g})")
+    return w
+
+
+class HoldMass(StrictModel):
+    """Multipliers on the controller's vehicle for the mass matrix ``M_h`` of the input
+    matrix ``B = [0; Ts M_h^-1]`` while the reference is constant (README, "Robustness");
+    ``A(x)``, and ``B`` while the reference moves, keep the vehicle's ``M``. Each > 0,
+    dimensionless; each scales the same vehicle-file keys as the
+    `auvctl.simulation.PlantScale` multiplier of its name."""
+
+    mass: PositiveFloat = 1.0
+    """``m`` and ``W`` together."""
+    inertia: PositiveFloat = 1.0
+    """``I_xx, I_yy, I_zz``."""
+    added_mass: PositiveFloat = 1.0
+    """Every added-mass derivative: all of ``M_A``."""
+
+    @property
+    def is_model(self) -> bool:
+        """``M_h`` is the vehicle's ``M`` (the paper's controller)."""
+        return self == HoldMass()
+
+    def build_vehicle(self, model: Vehicle) -> Vehicle:
+        """The vehicle whose ``M`` gives the hold's ``B``: ``model`` itself when every
+        multiplier is 1.
+
+        Raises
+        ------
+        InputError
+            The scaled mass matrix is not positive definite.
+        """
+        return scale_vehicle(model, self.model_dump(),
+                             f"{model.name} scaled by [controller.hold_mass]")
+
+
+class ControllerSettings(StrictModel):
+    """Controller settings; the defaults are the proposed controller's of Table II."""
+
+    type: Literal["velocity", "baseline"] = "velocity"
+    """``velocity`` (the paper's proposed controller) or ``baseline`` ("MPC [31]")."""
+    N: Annotated[int, Field(ge=2, le=1000)] = 20
+    """Prediction horizon, steps."""
+    Nu: PositiveInt = 8
+    """Control horizon, steps (``Nu <= N``); the input is held after it. The paper gives no
+    value; 8 keeps the plant's velocities within 1.03x their bounds in Case 1's start-up
+    (5 overshoots |w| by 10 %) at about the cost of 5, and lets y^d be reachable (the
+    governor skipped) on ~80 % of Case 1's steps."""
+    Q1: Weight = [2000.0, 2000.0, 2000.0, 1000.0, 1000.0, 1000.0]
+    """Output weight while the reference moves (Algorithm 1)."""
+    Q2: Weight = 1000.0
+    """Output weight while the reference is constant (Algorithm 1)."""
+    R: Weight = 0.05
+    """Weight on the input increments."""
+    P: Weight = 1.0
+    """Weight of the reachable-reference problem (20)."""
+    preview: bool = False
+    """Reference preview: the stage cost of (22) compares ``y(k+j|k)`` with ``y^d(k+j)``
+    and the governor (20) aims at ``y^d(k+N)`` (SPEC §8). False is the paper's formulation."""
+    scheduling: Literal["frozen", "predicted"] = "frozen"
+    """LPV matrices of the prediction: ``frozen`` at ``x(k)`` (eq. (16), the paper) or
+    ``predicted`` along the previous plan shifted by one step (SPEC §8)."""
+    scheduling_iterations: Annotated[int, Field(ge=1, le=10)] = 1
+    """Passes of the ``predicted`` scheduling per step (each re-schedules along the last
+    pass's plan and solves again)."""
+    hold_mass: HoldMass = HoldMass()
+    """The mass matrix of the input matrix ``B`` on the steps of a constant reference
+    (Algorithm 1's ``Q2`` steps: the docked hold), as multipliers on the vehicle's
+    (default: the vehicle's own, the paper's). Fewer kilograms in ``B`` make the hold
+    correct less per step: gain margin against a plant lighter than the model. The
+    proposed controller's, with frozen scheduling; the baseline ignores it."""
+
+    @model_validator(mode="after")
+    def _check(self) -> ControllerSettings:
+        if self.Nu > self.N:
+            raise KeyedValueError("Nu", f"Nu = {self.Nu} must not exceed N = {self.N}")
+        return self
+
+    @field_validator("Q1", "Q2", "R", "P")
+    @classmethod
+    def _weights(cls, w: Weight, info: ValidationInfo) -> Weight:
+        # per field, so the error names controller.R and is reported with the others
+        return _check_weight(w, definite=info.field_name in ("R", "P"))
+
+
+class LimitSettings(StrictModel):
+    """Input and state bounds (paper Section IV-A)."""
+
+    tau_max: PositiveVec6 = [600.0, 600.0, 600.0, 300.0, 300.0, 300.0]
+    """``|tau| <= tau_max``, N and N m."""
+    velocity_max: PositiveVec3 = [1.5, 1.0, 0.5]
+    """``|u|, |v|, |w|`` bounds, m/s."""
+    theta_max: Annotated[float, Field(gt=0, lt=math.pi / 2)] = 1.0
+    """``|theta|`` bound, rad (below pi/2, where J(eta) is singular)."""
+
+
+#: A workspace extent: a half-width (``|x| <= a``) or ``[min, max]``, told apart by shape.
+Interval = Annotated[
+    Annotated[float, Tag("half-width")]
+    | Annotated[list[float], Field(min_length=2, max_length=2), Tag("bounds")],
+    Discriminator(lambda v: "bounds" if isinstance(v, list) else "half-width"),
+]
+
+
+class WorkspaceSettings(StrictModel):
+    """Box the reachable reference ``r(k)`` must stay in: half-widths or ``[min, max]``, m."""
+
+    x: Interval | None = None
+    y: Interval | None = None
+    z: Interval | None = None
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper bounds on ``(x, y, z)``; ``-inf``/``inf`` where unbounded."""
+        lo, hi = np.full(3, -np.inf), np.full(3, np.inf)
+        for i, v in enumerate((self.x, self.y, self.z)):
+            if v is None:
+                continue
+            if isinstance(v, list):
+                lo[i], hi[i] = v
+            else:
+                lo[i], hi[i] = -abs(v), abs(v)
+        return lo, hi
+
+    @field_validator("x", "y", "z")
+    @classmethod
+    def _not_empty(cls, v: Interval | None) -> Interval | None:
+        # per field, so the error names workspace.x
+        if isinstance(v, list) and v[0] > v[1]:
+            raise ValueError(f"empty interval [{v[0]}, {v[1]}]")
+        if isinstance(v, float) and v < 0:
+            raise ValueError("a half-width must not be negative")
+        return v
+
+
+def workspace_bounds(
+    workspace: WorkspaceSettings | Mapping[str, Any] | None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Lower and upper bounds on ``(x, y, z)``, m, of a workspace given as settings, as the
+    dict a log's metadata holds (`WorkspaceSettings.model_dump`), or None (no box).
+
+    Returns
+    -------
+    lo, hi : (3,) arrays
+        ``-inf``/``inf`` where unbounded (everywhere for None).
+    """
+    if workspace is None:
+        return np.full(3, -np.inf), np.full(3, np.inf)
+    if not isinstance(workspace, WorkspaceSettings):
+        workspace = WorkspaceSettings.model_validate(dict(workspace))
+    return workspace.bounds()
+
+
+class SolverSettings(StrictModel):
+    """QP solver used by CVXPY for both problems."""
+
+    preset: PresetName | None = None
+    """``"fast"``: the fastest option (`auvctl.controller.solvers.SOLVER_PRESETS`); it sets
+    ``name``, ``formulation`` and ``interface``, which may then only be given with the same
+    values."""
+    name: str = DEFAULT_SOLVER
+    """Any installed CVXPY QP solver (``CLARABEL``, ``OSQP``, ``PIQP``, ...; see
+    `auvctl.controller.solve.qp_solvers`), in any case."""
+    options: dict[str, float | int | bool | str] = {}
+    """Passed to the solver as keyword arguments; checked on a trivial QP before a run
+    (`auvctl.controller.factory.check_solver`)."""
+    formulation: Formulation = DEFAULT_FORMULATION
+    """``sparse``: the stage-wise CVXPY problems that read like the paper; ``condensed``:
+    the same QPs with the prediction eliminated (small dense QPs for active-set solvers)."""
+    interface: Interface = DEFAULT_INTERFACE
+    """``cvxpy``: every QP through CVXPY's compiled problem. ``direct``: the condensed QPs
+    handed to DAQP without CVXPY (needs ``formulation = "condensed"``, ``name = "DAQP"``)."""
+    skip_governor: bool = True
+    """Skip the governor's QP when ``y^d(k)`` is reachable (exact; see VelocityFormMPC)."""
+    governor_margin: Annotated[float, Field(ge=0, lt=0.5)] = 0.01
+    """Fraction by which the governor (20) tightens the input, velocity and pitch bounds so
+    that (22) keeps an interior around ``r(k)``."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _apply_preset(cls, data: Any) -> Any:
+        if not isinstance(data, dict) or data.get("preset") is None:
+            return data
+        preset = SOLVER_PRESETS.get(data["preset"]) if isinstance(data["preset"], str) else None
+        if preset is None:
+            return data  # the field's own check reports it
+        for key, value in preset.items():
+            given = data.get(key)
+            if given is not None and (given.strip().upper() if key == "name" and
+                                      isinstance(given, str) else given) != value:
+                # an explicit key that contradicts the preset is an error, not overridden
+                raise KeyedValueError(key, f"{given!r} contradicts preset = "
+                                           f"{data['preset']!r}, which sets {key} = "
+                                           f"{value!r}; give one of them")
+        # whether DAQP is installed is asked with the other solver checks, before the run
+        # (`auvctl.controller.factory.check_solver`)
+        return {**data, **preset}
+
+    @field_validator("name")
+    @classmethod
+    def _upper_case(cls, name: str) -> str:
+        # whether the solver is installed and takes these options is asked when the run is
+        # built (`auvctl.controller.factory.check_solver`): the schema does not load solvers
+        return name.strip().upper()
+
+    @model_validator(mode="after")
+    def _direct_interface(self) -> SolverSettings:
+        if self.interface == "direct" and not has_direct_interface(self.name,
+                                                                    self.formulation):
+            raise KeyedValueError("interface",
+                                  f'interface = "direct" needs {direct_interface_needs()}')
+        return self
