@@ -10,6 +10,8 @@ Waves, eqs. (10)-(11), for each DoF ``i``::
 equivalent of the linear filter, so the statistics of ``z2`` do not depend on the step; its
 stationary standard deviation is ``K_w sigma / sqrt(4 xi omega_e)``. The bias ``d_i`` is a
 standard Wiener process clipped to ``[-d_max, d_max]``.
+
+The scenario's ``[disturbance]`` settings (`DisturbanceSettings`) close the module.
 """
 
 from __future__ import annotations

@@ -3,6 +3,9 @@
 A reference is a smooth trajectory up to ``t_end`` followed either by the docking transition
 of eqs. (18)-(19) (a straight line at the resultant speed ``U_s`` to the docking pose) or by
 holding the trajectory's last point. It is sampled at the control steps ``t_k = k Ts``.
+
+The scenario's ``[reference]`` settings (`SpiralReference`, `WaypointReference`) close the
+module.
 """
 
 from __future__ import annotations

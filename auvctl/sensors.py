@@ -8,6 +8,8 @@ A full-state measurement with white Gaussian noise and a constant bias::
 ``x = [eta; nu]``. The noise comes from a generator of its own, the stream
 `MEASUREMENT_STREAM` of the run's seed, so that switching the sensors on changes nothing
 else in the run (the waves draw from the root stream, ``default_rng(seed)``).
+
+The scenario's ``[measurement]`` settings (`MeasurementSettings`) close the module.
 """
 
 from __future__ import annotations

@@ -9,13 +9,7 @@ from __future__ import annotations
 
 import math
 
-from pydantic import (
-    NonNegativeInt,
-    PositiveFloat,
-    PositiveInt,
-    field_validator,
-    model_validator,
-)
+from pydantic import NonNegativeInt, PositiveFloat, PositiveInt, field_validator, model_validator
 
 from auvctl.validation import KeyedValueError, StrictModel, Vec6
 from auvctl.vehicle import Vehicle, load_vehicle, scale_vehicle
@@ -66,7 +60,6 @@ class InitialState(StrictModel):
             raise ValueError(f"theta = eta[4] = {eta[4]:g} rad: |theta| must be below pi/2, "
                              "where J(eta) is singular")
         return eta
-
 
 
 # --- beyond the paper (SPEC §8): a plant that differs from the model ---------------------

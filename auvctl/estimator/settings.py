@@ -6,14 +6,11 @@ deviations per component (diagonal covariances), in the units of the state they 
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Literal
 
-from pydantic import Field, NonNegativeFloat, PositiveFloat, PositiveInt
+from pydantic import PositiveInt
 
-from auvctl.validation import StrictModel
-
-NonNegativeVec6 = Annotated[list[NonNegativeFloat], Field(min_length=6, max_length=6)]
-PositiveVec6 = Annotated[list[PositiveFloat], Field(min_length=6, max_length=6)]
+from auvctl.validation import NonNegativeVec6, PositiveVec6, StrictModel
 
 #: measurement standard deviations the filter assumes when the scenario has no measurement
 #: noise (exact sensors) and none are given: small against the S1 profile (SPEC §8), so the
