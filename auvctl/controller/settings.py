@@ -68,6 +68,8 @@ def weight_matrix(w: Weight) -> np.ndarray:
 
 
 def _check_weight(w: Weight, *, definite: bool) -> Weight:
+    """``w`` if its matrix is symmetric and positive definite (``definite``) or positive
+    semidefinite, else a ValueError whose message pydantic reports at the weight's key."""
     M = weight_matrix(w)
     a = np.asarray(w, dtype=float)
     if a.ndim == 2 and not np.allclose(a, a.T, atol=1e-9 * max(1.0, np.abs(a).max())):
@@ -229,7 +231,8 @@ def workspace_bounds(
 
 
 class SolverSettings(StrictModel):
-    """QP solver used by CVXPY for both problems."""
+    """The QP solver of both problems and how it is called; which combinations exist is
+    `auvctl.controller.solvers`."""
 
     preset: PresetName | None = None
     """``"fast"``: the fastest option (`auvctl.controller.solvers.SOLVER_PRESETS`); it sets
