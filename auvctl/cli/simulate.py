@@ -1,0 +1,112 @@
+"""``auvctl simulate``: one run of a scenario, its summary and its HDF5 log."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.markup import escape
+
+from auvctl.cli.common import (
+    FastOption,
+    SetOption,
+    check_writable,
+    end_run,
+    err,
+    link_latest,
+    load_scenario_or_log,
+    output_path,
+    paragraphs,
+    run_progress,
+    user_errors,
+    warn,
+    with_fast,
+)
+
+HELP = paragraphs(
+    "Simulate one scenario, print a summary and write the HDF5 log.",
+    "Exit code 0 when the run completes; 1 when it stops early (diverged: the partial "
+    "log is still written, with complete = false); 2 on bad input; 130 on Ctrl-C "
+    "(the partial log is kept).",
+)
+EPILOG = (
+    "[bold]Examples[/]\n\n"
+    "auvctl simulate case2_test2\n\n"
+    "auvctl simulate scenarios/case1_spiral.toml -o outputs/spiral.h5\n\n"
+    "auvctl simulate case1_spiral --set controller.type=baseline --set controller.R=0.5\n\n"
+    "auvctl simulate case2_test1 --set simulation.duration=30 --seed 3 --quiet\n\n"
+    "auvctl simulate --from outputs/case2_test2.h5   (re-run a log's stored scenario)"
+)
+
+
+#: the shipped scenarios, named in the help (listed here, not asked of `auvctl.scenario`,
+#: which loads numpy: ``--help`` stays fast; a test checks the list is complete)
+SHIPPED = ("case1_spiral", "case1_baseline", "case1_preview", "case1_sensors", "case2_test1",
+           "case2_test2")
+
+ScenarioArg = Annotated[
+    str | None,
+    typer.Argument(metavar="SCENARIO",
+                   help="Scenario TOML file, or the name of a shipped scenario "
+                        f"({', '.join(SHIPPED)}).",
+                   show_default=False),
+]
+OutputOption = Annotated[
+    Path | None,
+    typer.Option("--output", "-o", help="Log file to write (a folder: "
+                 "<folder>/<scenario name>.h5). Default: outputs/<scenario name>.h5, "
+                 "with outputs/run.h5 pointing at the newest.",
+                 show_default=False),
+]
+SeedOption = Annotated[
+    int | None,
+    typer.Option("--seed", help="Seed of the wave disturbance (same as "
+                 "--set simulation.seed=N).", show_default=False),
+]
+FromOption = Annotated[
+    Path | None,
+    typer.Option("--from", help="Re-run the scenario stored in this log (further "
+                 "--set apply on top).", show_default=False),
+]
+QuietOption = Annotated[
+    bool, typer.Option("--quiet", "-q", help="No progress bar and no summary table.")
+]
+
+
+def simulate(scenario: ScenarioArg = None, set_: SetOption = None, output: OutputOption = None,
+             seed: SeedOption = None, from_log: FromOption = None, quiet: QuietOption = False,
+             fast: FastOption = False) -> None:
+    """Simulate one scenario, print a summary and write the HDF5 log."""
+    if (scenario is None) == (from_log is None):
+        raise typer.BadParameter("give a SCENARIO or --from LOG.h5 (one of them)",
+                                 param_hint="SCENARIO")
+    overrides = with_fast(set_, fast) + ([f"simulation.seed={seed}"] if seed is not None
+                                         else [])
+    with user_errors():
+        from auvctl.run import run_scenario
+
+        loaded = _load_checked(scenario, overrides, from_log)
+        s = loaded.scenario
+        path = output_path(output, s.name, from_log)
+        check_writable(path)
+        if not quiet:
+            err.print(f"simulating [bold]{escape(s.name)}[/] ({s.controller.type} "
+                      f"controller, {s.simulation.duration:g} s, {s.simulation.steps} steps)")
+        progress = run_progress(s.name, s.simulation.steps, s.simulation.Ts, quiet)
+        with progress as (report, caught):
+            result = run_scenario(loaded, on_step=report)
+    end_run(result, path, caught, quiet=quiet, substeps=s.simulation.substeps,
+            after_write=link_latest if output is None else None)
+
+
+def _load_checked(scenario: str | None, overrides: list[str], from_log: Path | None) -> Any:
+    """The scenario (or the log's), its solver checked before the run rather than on every
+    step, and its warnings said."""
+    from auvctl.controller.factory import check_solver
+
+    loaded = load_scenario_or_log(scenario, overrides, from_log)
+    check_solver(loaded.scenario, loaded.origin)
+    for w in loaded.warnings:
+        warn(f"{loaded.source}: {w}")
+    return loaded
