@@ -1,9 +1,9 @@
 """The configurations under test: solvers, formulations and interfaces, and which of their
 combinations exist.
 
-The bench's rules of which solver settings go together are the three constants below
-(`FORMULATIONS`, `INTERFACES`, `DIRECT`) and `Variant.is_valid`; nothing else in the
-bench reads them. Which solvers are installed comes from `auvctl.controller.solve`.
+Which solver settings go together is the controllers' table of solver rules
+(`auvctl.controller.solvers`), read here by `Variant.is_valid` and `bench_variants`; which
+solvers are installed comes from `auvctl.controller.solve`.
 """
 
 from __future__ import annotations
@@ -12,15 +12,19 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from auvctl.controller.solve import UNKNOWN_SOLVER, qp_solvers, why_not_qp_solver
+from auvctl.controller.solvers import (
+    DEFAULT_FORMULATION,
+    DEFAULT_INTERFACE,
+    DEFAULT_SOLVER,
+    FORMULATIONS,
+    INTERFACES,
+    combination_exists,
+)
 from auvctl.errors import InputError, Problem
 from auvctl.scenario import Scenario
 
 #: the path every other option is compared with (issue 5: "the Clarabel default path")
-REFERENCE_SOLVER, REFERENCE_FORMULATION = "CLARABEL", "sparse"
-FORMULATIONS = ("sparse", "condensed")
-INTERFACES = ("cvxpy", "direct")
-#: (solver, formulation) pairs that have a direct interface
-DIRECT = {("DAQP", "condensed")}
+REFERENCE_SOLVER, REFERENCE_FORMULATION = DEFAULT_SOLVER, DEFAULT_FORMULATION
 
 
 @dataclass(frozen=True)
@@ -40,13 +44,13 @@ class Variant:
     @property
     def is_reference(self) -> bool:
         return (self.solver, self.formulation, self.interface) == (
-            REFERENCE_SOLVER, REFERENCE_FORMULATION, "cvxpy")
+            REFERENCE_SOLVER, REFERENCE_FORMULATION, DEFAULT_INTERFACE)
 
     @property
     def is_valid(self) -> bool:
-        """The direct interface exists for DAQP on the condensed QPs only (SPEC of
-        ``solver.interface``)."""
-        return self.interface == "cvxpy" or (self.solver, self.formulation) in DIRECT
+        """The combination exists for the proposed controller (the direct interface for
+        DAQP on the condensed QPs only: `auvctl.controller.solvers`)."""
+        return combination_exists(self.solver, self.formulation, self.interface)
 
 
 @dataclass(frozen=True)
