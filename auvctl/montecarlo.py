@@ -65,7 +65,7 @@ if TYPE_CHECKING:
 
 #: the wave seed, drawn with ``seeds_vary``
 SEED_KEY = "simulation.seed"
-#: the keys of the simulated plant (`auvctl.scenario.PlantSettings`)
+#: the keys of the simulated plant (`auvctl.simulation.PlantSettings`)
 PLANT_KEY = "plant."
 #: drawn wave seeds are uniform in ``[0, SEED_RANGE)``
 SEED_RANGE = 2**31
