@@ -1,4 +1,4 @@
-"""HDF5 run logs (SPEC §7): `write_log` a `SimulationResult`, `read_log` it back.
+"""HDF5 run logs (docs/log.md): `write_log` a `SimulationResult`, `read_log` it back.
 
 A log is one HDF5 file per run. Every dataset carries ``units`` and ``long_name``; the
 (n, 6) datasets carry ``columns``. Every axis of every dataset has a named HDF5 dimension
@@ -14,7 +14,7 @@ refuses) and kept a solve's wall time in ``/solver/<qp>/time``; 2 adds the scale
 names that dataset ``solve_time`` (``time`` is the dimension); 2 also adds
 ``/input/tau_clipped`` (what the clip of a solver-tolerance overshoot of ``tau_max`` added),
 ``/solver/<qp>/message`` (why a solve's answer was not used as is; ``""`` when there is
-nothing to say) and (SPEC §8) the optional ``/measurement/{eta,nu}`` and
+nothing to say) and (docs/log.md#versions) the optional ``/measurement/{eta,nu}`` and
 ``/estimate/{eta,nu}`` (written when the run had sensors or an estimator) and the root
 attributes ``plant_vehicle``, ``plant_vehicle_file``, ``plant_scale``, ``measurement`` and
 ``estimator`` (JSON text). `read_log` reads both.

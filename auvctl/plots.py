@@ -45,7 +45,7 @@ FIGURES = (
 )
 #: Figures drawn only when a run has what they show (`build_figures` leaves them out else).
 OPTIONAL_FIGURES = {
-    # the estimate against the truth and the measurements (SPEC §8)
+    # the estimate against the truth and the measurements (docs/results.md#sensors)
     "fig10_estimate": lambda r: r.measured_eta is not None or r.estimated_eta is not None,
 }
 #: File formats `render_figures` writes.
@@ -127,7 +127,7 @@ def run_label(result: SimulationResult) -> str:
     md = result.metadata or {}
     name = md.get("scenario_name") or Path(str(md.get("source") or "run")).stem or "run"
     controller = md.get("controller")
-    # runs of one scenario that differ in the formulation beyond the paper (SPEC §8)
+    # runs of one scenario that differ in the formulation beyond the paper (preview, scheduling)
     if controller and md.get("preview"):
         controller += ", preview"
     if controller and md.get("scheduling") == "predicted":

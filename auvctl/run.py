@@ -118,7 +118,7 @@ def plant_substeps(loaded: LoadedScenario, plant: Vehicle, model: Vehicle) -> in
 
 def plant_vehicle(s: Scenario, vehicle: Vehicle) -> Vehicle:
     """The simulated plant's vehicle: ``vehicle`` (the controller's model) unless
-    ``[plant]`` gives another file or scales (SPEC §8)."""
+    ``[plant]`` gives another file or scales (docs/scenario.md#plant)."""
     return vehicle if s.plant.is_model else s.plant.build_vehicle(s.vehicle)
 
 

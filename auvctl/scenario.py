@@ -1,4 +1,4 @@
-"""Scenario files: the validated settings of one run (SPEC §6).
+"""Scenario files: the validated settings of one run (docs/scenario.md).
 
 A scenario is a TOML file; every key is checked (unknown keys are errors), defaults are the
 paper's (Table II, Section IV-A). Limits live in the scenario, vehicle numbers live in the
@@ -92,11 +92,11 @@ class Scenario(StrictModel):
     disturbance: DisturbanceSettings = DisturbanceSettings()
     solver: SolverSettings = SolverSettings()
     measurement: MeasurementSettings = MeasurementSettings()
-    """Sensor noise and bias (SPEC §8; default off)."""
+    """Sensor noise and bias (docs/scenario.md#measurement; default off)."""
     estimator: EstimatorSettings = EstimatorSettings()
-    """State estimator between sensors and controller (SPEC §8; default none)."""
+    """State estimator between sensors and controller (default none)."""
     plant: PlantSettings = PlantSettings()
-    """The simulated plant when it differs from the model (SPEC §8; default the model)."""
+    """The simulated plant when it differs from the model (default the model)."""
 
     @model_validator(mode="after")
     def _plant_vehicle_valid(self) -> Scenario:
@@ -302,7 +302,7 @@ def scenario_from_text(text: str, source: str = "<scenario>") -> LoadedScenario:
 
 
 def observer_metadata(s: Scenario, plant_name: str) -> dict[str, str]:
-    """The log's root attributes of SPEC §8 for a run: the plant's vehicle (its name and
+    """The log's schema-2 root attributes of a run: the plant's vehicle (its name and
     file) and scales, the measurement and estimator settings (JSON text).
 
     Parameters

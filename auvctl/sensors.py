@@ -1,5 +1,5 @@
 """The vehicle's sensors: what the controller (or the estimator) is given instead of the
-plant's true state (SPEC §8, ``[measurement]``).
+plant's true state (``[measurement]``, docs/scenario.md).
 
 A full-state measurement with white Gaussian noise and a constant bias::
 
@@ -23,7 +23,7 @@ from auvctl.kinematics import Array
 from auvctl.validation import KeyedValueError, NonNegativeVec6, StrictModel, Vec6
 
 #: Reference sensor profiles, noise standard deviations ``(eta, nu)``: m, m, m, rad, rad,
-#: rad and m/s x3, rad/s x3. "S1" (SPEC §8): position 2/2/1 cm, attitude 0.2 deg,
+#: rad and m/s x3, rad/s x3. "S1": position 2/2/1 cm, attitude 0.2 deg,
 #: velocity 0.5 cm/s, rates ~0.1 deg/s.
 SENSOR_PROFILES: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {
     "S1": ((0.02, 0.02, 0.01, 0.0035, 0.0035, 0.0035),

@@ -46,7 +46,7 @@ class SimulationSettings(StrictModel):
 
 
 class InitialState(StrictModel):
-    """Initial state; ``x(-1) = x(0)`` and ``tau(-1) = 0`` (SPEC §1)."""
+    """Initial state; ``x(-1) = x(0)`` and ``tau(-1) = 0`` (docs/conventions.md#time)."""
 
     eta: Vec6 = [0.0] * 6
     """``[x, y, z, phi, theta, psi]`` in m and rad."""
@@ -62,7 +62,7 @@ class InitialState(StrictModel):
         return eta
 
 
-# --- beyond the paper (SPEC §8): a plant that differs from the model ---------------------
+# --- beyond the paper: a plant that differs from the model (docs/scenario.md#plant) -------
 
 
 class PlantScale(StrictModel):

@@ -1,4 +1,5 @@
-"""Closed-loop simulation: fixed-step RK4 on the plant, zero-order hold on the input (SPEC §4).
+"""Closed-loop simulation: fixed-step RK4 on the plant, zero-order hold on the input
+(docs/conventions.md#plant).
 
 Per control interval ``[t_k, t_{k+1})`` the simulator takes ``substeps`` RK4 steps with
 ``tau(k)`` held, the wave force held over each sub-step and the wave state advanced after it.
@@ -115,7 +116,7 @@ OBSERVER_FIELDS = ("measured_eta", "measured_nu", "estimated_eta", "estimated_nu
 
 @dataclass
 class SimulationResult:
-    """A run's time series; row ``k`` refers to ``t_k = k Ts`` (SPEC §1).
+    """A run's time series; row ``k`` refers to ``t_k = k Ts`` (docs/conventions.md#time).
 
     Attributes
     ----------
@@ -376,7 +377,7 @@ def simulate(
                                     measured=sensor is not None,
                                     estimated=estimator is not None)
     x = np.asarray(x0, dtype=float).copy()
-    x_hat_prev: Array | None = None  # x_hat(-1) = x_hat(0), SPEC §1
+    x_hat_prev: Array | None = None  # x_hat(-1) = x_hat(0), docs/conventions.md#time
     tau_prev = np.zeros(6)
     vc = plant.current_ned
     k = 0

@@ -145,7 +145,7 @@ def mass_matrix(spec: VehicleFile) -> Array:
 
 
 def coriolis_matrix_of(Mp: Array, nu: Array) -> Array:
-    """Skew-symmetric Coriolis matrix of a 6x6 mass matrix (SPEC §2).
+    """Skew-symmetric Coriolis matrix of a 6x6 mass matrix (docs/conventions.md#plant).
 
     ``C(nu) = [[0, -S(M11 nu1 + M12 nu2)], [-S(M11 nu1 + M12 nu2), -S(M21 nu1 + M22 nu2)]]``.
 

@@ -89,7 +89,7 @@ def test_replay_feeds_exactly_the_logged_states_and_inputs(sim_log):
     assert [s[0] for s in rec.seen] == list(range(len(x)))
     for k, xk, xp, tp in rec.seen:
         np.testing.assert_array_equal(xk, x[k])
-        # SPEC §1: x(-1) = x(0), tau(-1) = 0; tau(k-1) is the LOGGED input, not the
+        # docs/conventions.md#time: x(-1) = x(0), tau(-1) = 0; tau(k-1) is the LOGGED input, not the
         # recorder's own (absurd) 1e6 N
         np.testing.assert_array_equal(xp, x[k - 1] if k else x[0])
         np.testing.assert_array_equal(tp, tau[k - 1] if k else np.zeros(6))

@@ -1,4 +1,4 @@
-"""CvxpySolve's Clarabel fast path (issue 12): solving from CVXPY's compiled program gives
+"""CvxpySolve's Clarabel fast path (docs/speed.md): solving from CVXPY's compiled program gives
 what ``problem.solve`` gives, bit for bit.
 
 The reference is the same controller with ``CvxpySolve(fast_path=False)``, which sends

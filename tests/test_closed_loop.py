@@ -48,7 +48,7 @@ def test_case1_proposed_controller_tracks_and_docks_offset_free(seed):
     res = run("case1_spiral", seed)
     assert res.complete, res.stop_reason
     assert not res.degraded.any()
-    # issue 11: no fallback step (seed 0's one "almost solved" governor answer that failed
+    # no fallback step (seed 0's one "almost solved" governor answer that failed
     # the plan check, at t = 271.7 s, is re-solved accurately and used)
     assert res.fallback_steps() == 0
     err = docking_error(res)

@@ -1,4 +1,4 @@
-"""Closed-loop figures of reference preview and predicted scheduling (issue 11), current and
+"""Closed-loop figures of reference preview and predicted scheduling, current and
 waves on, seeds 0-2 (select with ``-m closed_loop``).
 
 Case 1: the preview removes the lag behind the spiral in x and y (the paper's formulation

@@ -25,7 +25,7 @@ from auvctl.vehicle import Vehicle, VehicleFile, load_vehicle
 
 TS = 0.1
 S1 = np.array([0.02, 0.02, 0.01, 0.0035, 0.0035, 0.0035,
-               0.005, 0.005, 0.005, 0.002, 0.002, 0.002])  # SPEC §8, sensor profile S1
+               0.005, 0.005, 0.005, 0.002, 0.002, 0.002])  # sensor profile S1
 
 
 def linear_vehicle(m: float = 100.0, inertia: float = 10.0) -> Vehicle:

@@ -1,4 +1,4 @@
-"""Closed-loop acceptance of the extended Kalman filter (issue 10): Case 1 with the S1
+"""Closed-loop acceptance of the extended Kalman filter (docs/results.md): Case 1 with the S1
 sensors (`scenarios/case1_sensors.toml`) for three seeds, and with exact sensors.
 
 The figures are the issue's, on the TRUE pose over the final 30 s: with S1 noise the

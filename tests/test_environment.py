@@ -1,4 +1,4 @@
-"""Ocean disturbances (SPEC §3): the wave model's statistics, its bias, its randomness, and
+"""Ocean disturbances: the wave model's statistics, its bias, its randomness, and
 the body-frame current."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The loop of SPEC §8 between plant, sensors, estimator and controller: who gets what at
+"""The loop between plant, sensors, estimator and controller: who gets what at
 step k, the true state in the record, and the paper's cases unchanged without the new
 sections."""
 
@@ -82,7 +82,7 @@ def test_plant_ignores_the_sensors_with_a_constant_input():
 
 
 def _reference_loop(loaded):
-    """The loop as it was before SPEC §8: the controller is given the plant's x(k) and
+    """The loop without sensors or estimator: the controller is given the plant's x(k) and
     x(k-1) directly (x(-1) = x(0), tau(-1) = 0)."""
     run = build_run(loaded)
     s = run.scenario

@@ -1,4 +1,4 @@
-"""The fastest option (issue 12): the condensed prediction against the powers of ``A``, one
+"""The fastest option (docs/speed.md): the condensed prediction against the powers of ``A``, one
 prediction shared by both QPs, DAQP warm-started on two-sided rows against a cold solve
 and CVXPY, and the ``solver.preset = "fast"`` switch (``--fast``)."""
 

@@ -1,8 +1,8 @@
-"""The hold's mass matrix (``[controller.hold_mass]``, README "Robustness"): on the steps of
+"""The hold's mass matrix (``[controller.hold_mass]``, docs/robustness.md): on the steps of
 a constant reference the input matrix is ``B = [0; Ts M_h^-1]`` with a scaled mass matrix,
 checked by hand from Table I in the QPs every solver path solves; the moving reference
 keeps the paper's ``B``; validation; and the hold it makes stable on a plant whose sway-yaw
-mode is lighter than the model's (Monte Carlo draw 35 of the README's study)."""
+mode is lighter than the model's (Monte Carlo draw 35 of docs/robustness.md)."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ from auvctl.errors import InputError
 from auvctl.run import build_run, run_scenario
 from auvctl.scenario import load_scenario, scenario_from_dict
 
-# Table I (SPEC §2), the independent reference: rigid body and the added-mass entries of
+# Table I (docs/vehicle.md), the independent reference: rigid body and the added-mass entries of
 # the sway-yaw block
 m, XG, IZZ = 197.8, -1.378, 114.0
 Y_VDOT, N_RDOT, Y_RDOT = 230.0, 161.0, 28.3
@@ -119,7 +119,7 @@ def test_bad_hold_mass_exits_2_naming_the_key(overrides, key, words):
     assert key in result.output and "case1_spiral" in result.output and words in result.output
 
 
-# Monte Carlo draw 35's plant (README, Robustness): its sway-yaw mode is 3.8 times lighter
+# Monte Carlo draw 35's plant (docs/robustness.md): its sway-yaw mode is 3.8 times lighter
 # than the model's; no waves or current, a constant reference, 20 mrad of yaw to start
 LIGHT_PLANT_HOLD = {
     "name": "hold_on_a_light_plant",
@@ -140,7 +140,7 @@ def test_the_hold_mass_makes_the_hold_stable_on_a_lighter_plant():
         return np.abs(tail[:, 5]).mean(), np.abs(tail[:, 1]).max()  # yaw, sway (y)
 
     # the paper's B: the docked loop is unstable on this plant and settles into the
-    # 0.3-Hz sway-yaw orbit of about 10 mrad (README), twice the 5-mrad docking bound
+    # 0.3-Hz sway-yaw orbit of about 10 mrad (docs/robustness.md), twice the 5-mrad docking bound
     psi, y = last_20_s([])
     assert psi > 0.005 and y > 0.001
     # the hold's B with 10 % less added mass: the yaw decays (to rounding) and so does y

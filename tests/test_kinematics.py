@@ -1,4 +1,4 @@
-"""Kinematics: S(a), J1 = R_zyx and J2 = T_zyx (SPEC §2, Fossen's conventions)."""
+"""Kinematics: S(a), J1 = R_zyx and J2 = T_zyx (docs/conventions.md#frames, Fossen's)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""HDF5 logs: the schema of SPEC §7, round trip, atomic writes and bad files."""
+"""HDF5 logs: the schema of docs/log.md, round trip, atomic writes and bad files."""
 
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ from auvctl.scenario import load_scenario, scenario_from_text
 from auvctl.simulator import SOLVER_FIELDS
 
 DURATION, TS = 2.0, 0.1
-ROWS = round(DURATION / TS) + 1  # t_k = k Ts for k = 0..steps (SPEC §1)
+ROWS = round(DURATION / TS) + 1  # t_k = k Ts for k = 0..steps (docs/conventions.md#time)
 OVERRIDES = [f"simulation.duration={DURATION}", "simulation.seed=7"]
 
 SERIES_6 = {
@@ -98,7 +98,7 @@ def test_every_dataset_has_units_long_name_and_the_time_scale(log_path):
         assert f["solver/mpc/solve_time"].attrs["units"] == "s"
 
 
-#: the dimensions of SPEC §7's datasets, named independently of the writer's table
+#: the dimensions of the datasets of docs/log.md, named independently of the writer's table
 DIMS = {
     "state/eta": ("time", "dof"), "state/nu": ("time", "dof_nu"),
     "reference/desired": ("time", "dof"), "reference/reachable": ("time", "dof"),
@@ -371,7 +371,7 @@ def test_messages_and_clip_amounts_are_kept_per_step(run, tmp_path):
     np.testing.assert_array_equal(back.tau_unclipped, res.tau - res.tau_clipped)
 
 
-# --- schema 2 (SPEC §8): measurements, estimates and the plant's root attributes ---------
+# --- schema 2 (docs/log.md): measurements, estimates and the plant's root attributes ---------
 
 OBSERVER_SERIES = {
     "measurement/eta": ("measured_eta", SERIES_6["state/eta"]),

@@ -192,7 +192,7 @@ def test_input_rate_is_the_mean_absolute_increment_over_the_final_window():
 def test_input_rate_of_a_short_run_counts_the_first_step_from_tau_minus_1_zero():
     res = make(5)  # 4 s, inside one window
     res.tau[:, 1] = 5.0
-    # tau(-1) = 0 (SPEC §1): one step of 5 N over five rows
+    # tau(-1) = 0 (docs/conventions.md#time): one step of 5 N over five rows
     assert summarize(res)["input_rate_Y"] == pytest.approx(1.0)
 
 

@@ -1,4 +1,4 @@
-"""A plant that differs from the controller's model (SPEC §8, [plant]): which matrix
+"""A plant that differs from the controller's model (docs/scenario.md#plant): which matrix
 entries each multiplier changes (by hand from Table I), validation, and who gets which
 vehicle."""
 
@@ -14,7 +14,7 @@ from auvctl.run import build_run, run_scenario
 from auvctl.scenario import load_scenario
 from auvctl.vehicle import DATA_DIR, added_mass, scale_vehicle
 
-# Table I (SPEC §2), written out here as the independent reference
+# Table I (docs/vehicle.md), written out here as the independent reference
 m, W, B, XB = 197.8, 1940.0, 1999.0, -1.378
 IXX, IYY, IZZ = 5.8, 144.0, 114.0
 SM, SI, SA, SD, SB = 1.1, 1.2, 1.3, 0.7, 1.02
@@ -75,7 +75,7 @@ def test_plant_vehicle_file_replaces_the_plants_vehicle_only(tmp_path):
                        controller=ConstantInput())
     assert res.metadata["plant_vehicle"] == "Heavy" and res.metadata["vehicle"] == "Naminow-D"
     # W - B = +40 N instead of -59 N: at rest and level the first step's acceleration is
-    # M^-1 (-g) with g = [0, 0, -(W - B), 0, x_g (W - B), 0] (by hand, SPEC §2)
+    # M^-1 (-g) with g = [0, 0, -(W - B), 0, x_g (W - B), 0] (by hand, docs/conventions.md#plant)
     net = W - 1900.0
     g = np.array([0.0, 0.0, -net, 0.0, XB * net, 0.0])
     heavy = build_run(load_scenario("case2_test1", [*calm, f'plant.vehicle="{vehicle_file}"']))

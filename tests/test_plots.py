@@ -25,7 +25,7 @@ EXPECTED = (
     "fig3_waves", "fig4_trajectory_3d", "fig5_errors", "fig5_inputs", "fig6_velocities",
     "fig7_predicted_dnu", "fig8_profiles", "fig9_xy",
 )
-# paper Section IV-A / SPEC §5
+# paper Section IV-A, docs/scenario.md#limits
 TAU_MAX = [600.0, 600.0, 600.0, 300.0, 300.0, 300.0]
 VELOCITY_MAX = [1.5, 1.0, 0.5]
 # a unit in brackets at the end, optionally with a note: "y (m, east)"
@@ -182,7 +182,7 @@ def test_linear_velocities_have_their_bounds_and_angular_ones_none(case2):
 
 def test_workspace_box_is_drawn_exactly_when_the_scenario_has_one(case1, case2):
     (box,) = _workspace_artists(build_figures([case2])["fig9_xy"])
-    # case2_test2: |x| <= 16, |y| <= 25 (SPEC §6)
+    # case2_test2: |x| <= 16, |y| <= 25 (docs/scenario.md)
     assert isinstance(box, Rectangle)
     assert (box.get_x(), box.get_y()) == (-16.0, -25.0)
     assert (box.get_width(), box.get_height()) == (32.0, 50.0)

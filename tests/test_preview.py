@@ -251,9 +251,9 @@ np.savez(sys.argv[2], eta=res.eta, nu=res.nu, tau=res.tau, reachable=res.reachab
 """
 
 
-# Issue 9 made the governor skip exact (it refuses a target the full bounds reach but the
+# The exact governor skip (docs/qps.md#skip) (it refuses a target the full bounds reach but the
 # governor's tightened ones do not, and then solves (20)): from the third step of Case 1
-# that moves r by ~1e-8 m against OLD_COMMIT, as the issue expects. Everything else of the
+# that moves r by ~1e-8 m against OLD_COMMIT, as expected. Everything else of the
 # paper path is unchanged, which the comparison with the skip off shows to the last bit.
 @pytest.mark.parametrize(("name", "overrides"), [
     ("case1_spiral", ("solver.skip_governor=false",)), ("case2_test1", ()),

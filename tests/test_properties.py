@@ -1,6 +1,6 @@
-"""Property tests (issue 6, item 7), with hypothesis.
+"""Property tests, with hypothesis.
 
-1. Any valid scenario within the documented ranges (SPEC §6 and the scenario schema: Ts,
+1. Any valid scenario within the documented ranges (docs/scenario.md and the scenario schema: Ts,
    substeps, horizons, weights, limits, current, waves, workspace, both controllers) runs
    a few closed-loop steps with real Clarabel solves: no exception, the input finite and
    within ``|tau| <= tau_max`` on every step, and a log that reads back. A run may stop

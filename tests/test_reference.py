@@ -1,4 +1,4 @@
-"""Desired trajectories (SPEC §6, paper eqs. (18), (19), (26), (27)): the Case 1 spiral and
+"""Desired trajectories (docs/scenario.md, paper eqs. (18), (19), (26), (27)): the Case 1 spiral and
 its docking transition, and the Case 2 waypoints."""
 
 from __future__ import annotations
@@ -120,7 +120,7 @@ def test_case2_waypoints_at_a_quarter_metre_per_second():
 
 
 def test_shipped_scenarios_build_these_references():
-    # the scenario files describe the same references as SPEC §6
+    # the scenario files describe the same references as docs/scenario.md
     case1 = build_reference(load_scenario("case1_spiral").scenario)
     np.testing.assert_allclose(case1.sample(5001), _case1().sample(5001), atol=1e-12)
     for name in ("case2_test1", "case2_test2"):

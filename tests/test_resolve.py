@@ -1,4 +1,4 @@
-"""The accurate re-solve of a rejected "almost solved" answer (issue 11, SPEC §5).
+"""The accurate re-solve of a rejected "almost solved" answer (docs/qps.md#checks).
 
 Two steps of Case 1 (current and waves on, seed 0), captured from full runs at the step
 where Clarabel, with the speed settings, answered "almost solved" with a plan that fails
@@ -22,7 +22,7 @@ from auvctl.controller.velocity_mpc import select_Q
 from auvctl.run import build_run
 from auvctl.scenario import load_scenario
 
-BOUND_TOL = 1e-6  # fraction of each bound (the check's tolerance, SPEC §5)
+BOUND_TOL = 1e-6  # fraction of each bound (the check's tolerance, docs/qps.md#checks)
 TERMINAL_TOL, TERMINAL_DNU_TOL = 1e-5, 1e-5  # m (rad), m/s (rad/s)
 
 # the baseline, case1_spiral --set controller.type=baseline, seed 0, step 1778 (t = 177.8 s)

@@ -1,4 +1,4 @@
-"""Robustness (issue 6): bad input gets one clear message, faults never lose a run, runs are
+"""Robustness: bad input gets one clear message, faults never lose a run, runs are
 reproducible.
 
 Every check goes through the real parts: the CLI (Typer's CliRunner, or a real
@@ -589,7 +589,7 @@ def faulty_run(overrides: list[str], faults: dict[str, dict[int, str]]):
 
 
 def _expected_kinds(mpc_steps: set[int], both_steps: set[int], nu: int, n: int) -> list[int]:
-    """The fallback of (22) per step, by Algorithm 1's chain (SPEC §5), from the schedule
+    """The fallback of (22) per step, by Algorithm 1's chain (docs/qps.md), from the schedule
     alone: the governor's plan when only (22) fails; when both fail the previous plan
     shifted (Nu - 1 increments are left of it), then the input held."""
     from auvctl.controller.base import Fallback
@@ -852,7 +852,7 @@ def _datasets(path: Path) -> dict[str, tuple[np.ndarray, dict]]:
 def _assert_same_run(a: Path, b: Path, skip_attrs: set[str]) -> None:
     da, db = _datasets(a), _datasets(b)
     assert set(da) == set(db)
-    assert len(da) > 20  # every dataset of SPEC §7, not a handful
+    assert len(da) > 20  # every dataset of docs/log.md, not a handful
     for name in sorted(set(da) - TIMING - {"/"}):
         np.testing.assert_array_equal(db[name][0], da[name][0], err_msg=name)
         assert db[name][0].dtype == da[name][0].dtype, name

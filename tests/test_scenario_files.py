@@ -1,4 +1,4 @@
-"""Scenario files (SPEC §6): the shipped scenarios, strict keys, round trips, overrides."""
+"""Scenario files (docs/scenario.md): the shipped scenarios, strict keys, round trips, overrides."""
 
 from __future__ import annotations
 

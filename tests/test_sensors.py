@@ -1,4 +1,4 @@
-"""The measurement model of SPEC §8 ([measurement]): noise statistics, its own random
+"""The measurement model ([measurement]): noise statistics, its own random
 stream (the waves do not change when it is switched on), the S1 profile, validation."""
 
 from __future__ import annotations
@@ -78,7 +78,7 @@ def test_switching_noise_on_leaves_the_wave_realisation_unchanged():
 
 def test_profile_s1_with_a_scale_is_s1_times_the_scale():
     eta, nu = SENSOR_PROFILES["S1"]
-    # SPEC §8's numbers
+    # the S1 numbers of docs/scenario.md#measurement
     assert eta == (0.02, 0.02, 0.01, 0.0035, 0.0035, 0.0035)
     assert nu == (0.005, 0.005, 0.005, 0.002, 0.002, 0.002)
     s = load_scenario("case1_spiral", ["measurement.enabled=true", 'measurement.profile="S1"',

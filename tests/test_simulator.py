@@ -1,4 +1,4 @@
-"""The closed-loop simulator (SPEC §1, §4): RK4 accuracy and invariants, drift with the
+"""The closed-loop simulator (docs/conventions.md): RK4 accuracy and invariants, drift with the
 current, the controller's view of time, clean early stops, reproducible runs."""
 
 from __future__ import annotations
@@ -139,7 +139,7 @@ def test_vehicle_at_rest_comes_to_drift_with_the_water(vehicle, no_waves):
     assert np.linalg.norm(mean_velocity - VC) < 0.15 * speed
 
 
-# --- what the controller sees (SPEC §1) --------------------------------------------------
+# --- what the controller sees (docs/conventions.md#time) ----------------------------------------
 
 class Recorder:
     """A controller that records what it is given and returns a different input each step."""

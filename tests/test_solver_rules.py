@@ -24,7 +24,7 @@ NAMES = ("CLARABEL", "DAQP", "OSQP")
 
 
 def _documented(controller: str, name: str, formulation: str, interface: str) -> bool:
-    # the rule as README and the [solver] docstrings state it, written out independently
+    # the rule as docs/scenario.md and the [solver] docstrings state it, written out independently
     return interface == "cvxpy" or (controller, name, formulation) == (
         "velocity", "DAQP", "condensed")
 

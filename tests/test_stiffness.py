@@ -1,6 +1,6 @@
 """The plant's RK4 sub-steps chosen from its stiffness (`auvctl.stiffness`,
 `auvctl.run.plant_substeps`): a hand-checked rate and bound, the two Monte Carlo draws of
-issue 10 whose plant diverged in its first interval, and the nominal plant unchanged."""
+the robustness study whose plant diverged in its first interval, and the nominal plant unchanged."""
 
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ from auvctl.stiffness import (
 from auvctl.validation import validate
 from auvctl.vehicle import Vehicle, VehicleFile, load_vehicle, scale_vehicle
 
-#: the draws of issue 10's study whose plant diverged at t = 0.1 s even at 20 sub-steps:
+#: the draws of the robustness study whose plant diverged at t = 0.1 s even at 20 sub-steps:
 #: added mass x0.82-0.86 with inertia x0.73-0.83, M nearly singular (wave seed, scales)
 DIVERGED = {
     998964815: {"added_mass": 0.864143141642, "damping": 0.763998524065,

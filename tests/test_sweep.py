@@ -294,7 +294,7 @@ def test_default_grids_around_the_scenario_value(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------
-# Ctrl-C (issue 6, item 5): a real subprocess, SIGINT to its whole process group
+# Ctrl-C: a real subprocess, SIGINT to its whole process group
 
 
 #: the interrupted sweep: two 2-s runs, then two 300-s runs (seconds each), so that its

@@ -1,4 +1,4 @@
-"""The vehicle model (SPEC §2): data file, M, C(nu), D(nu), g(eta) and the plant derivative."""
+"""The vehicle model: data file, M, C(nu), D(nu), g(eta) and the plant derivative."""
 
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ pitch = st.floats(-1.4, 1.4, allow_nan=False)
 
 SHIPPED = DATA_DIR / "naminow_d.toml"
 
-# Table I of the paper, as printed in SPEC §2 (typed in from the spec, not from the file)
+# Table I of the paper (docs/vehicle.md), typed in by hand, not read from the file
 TABLE_I = {
     "rigid_body": {"m": 197.8, "W": 1940.0, "B": 1999.0, "I_xx": 5.8, "I_yy": 144.0,
                    "I_zz": 114.0, "r_b": [-1.378, 0.0, 0.0], "r_g": [-1.378, 0.0, 0.0]},
@@ -46,7 +46,7 @@ def test_shipped_file_is_table_I(vehicle):
 
 
 def test_shipped_file_notes_the_other_I_yy():
-    # SPEC §2: the source publication gives I_yy = 114; the file must say so
+    # docs/vehicle.md#iyy: the source publication gives I_yy = 114; the file must say so
     text = SHIPPED.read_text()
     assert "114" in text and "I_yy" in text and "Uchihori" in text
 

@@ -25,7 +25,7 @@ from auvctl.bench.variants import Skipped
 
 #: version of the JSON report's layout
 REPORT_VERSION = 2
-#: relative |tau| agreement asked of a faster solver option (issue 5)
+#: relative |tau| agreement asked of a faster solver option (docs/speed.md)
 AGREEMENT_TOLERANCE = 1e-3
 REPLAY_NOTE = ("step 0 (compile) is reported as first_step_ms and left out of the "
                "statistics; times in ms; figures are medians over the repeats")

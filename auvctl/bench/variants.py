@@ -23,7 +23,7 @@ from auvctl.controller.solvers import (
 from auvctl.errors import InputError, Problem
 from auvctl.scenario import Scenario
 
-#: the path every other option is compared with (issue 5: "the Clarabel default path")
+#: the path every other option is compared with (docs/speed.md: Clarabel, sparse, CVXPY)
 REFERENCE_SOLVER, REFERENCE_FORMULATION = DEFAULT_SOLVER, DEFAULT_FORMULATION
 
 

@@ -36,7 +36,7 @@ from rich.table import Table
 
 from auvctl.errors import AuvctlError
 
-#: exit codes (also in the module docstring and the README)
+#: exit codes (also in the module docstring and docs/usage.md)
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 

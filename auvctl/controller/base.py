@@ -18,7 +18,7 @@ DATA_ERRORS = (np.linalg.LinAlgError, ArithmeticError)
 
 @dataclass(frozen=True)
 class ConstraintSet:
-    """Bounds shared by every QP (paper eqs. (8), (14); SPEC §5).
+    """Bounds shared by every QP (paper eqs. (8), (14); docs/qps.md#constraints).
 
     Attributes
     ----------

@@ -1,4 +1,4 @@
-"""The baseline "MPC [31]" the paper compares against: positional LPV-MPC (SPEC §5).
+"""The baseline "MPC [31]" the paper compares against: positional LPV-MPC (docs/qps.md#baseline).
 
 Same LPV model (16), same input and state constraints, but the positional prediction
 ``x(k+j+1|k) = A x(k+j|k) + B tau(k+j|k)`` from ``x(k|k) = x(k)``, the cost
@@ -110,7 +110,7 @@ class PositionalMPCProblem:
 
 
 class BaselineMPC:
-    """Positional LPV-MPC, "MPC [31]" (SPEC §5), with Algorithm 1's Q switching.
+    """Positional LPV-MPC, "MPC [31]" (docs/qps.md#baseline), with Algorithm 1's Q switching.
 
     Parameters are as for `VelocityFormMPC`; ``weights.P`` is unused.
     """

@@ -2,7 +2,7 @@
 disturbances, forward Euler.
 
 ``A(x) = [[I, Ts J(eta)], [0, I - Ts M^-1 (C(nu) + D(nu))]]``, ``B = [0; Ts M^-1]``.
-(The paper prints ``(I - M^-1(C + D)) Ts``; the bracket is a typo, SPEC §5.)
+(The paper prints ``(I - M^-1(C + D)) Ts``; the bracket is a typo, docs/conventions.md#typos.)
 """
 
 from __future__ import annotations

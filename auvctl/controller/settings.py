@@ -84,7 +84,7 @@ def _check_weight(w: Weight, *, definite: bool) -> Weight:
 
 class HoldMass(StrictModel):
     """Multipliers on the controller's vehicle for the mass matrix ``M_h`` of the input
-    matrix ``B = [0; Ts M_h^-1]`` while the reference is constant (README, "Robustness");
+    matrix ``B = [0; Ts M_h^-1]`` while the reference is constant (docs/robustness.md);
     ``A(x)``, and ``B`` while the reference moves, keep the vehicle's ``M``. Each > 0,
     dimensionless; each scales the same vehicle-file keys as the
     `auvctl.simulation.PlantScale` multiplier of its name."""
@@ -136,10 +136,10 @@ class ControllerSettings(StrictModel):
     """Weight of the reachable-reference problem (20)."""
     preview: bool = False
     """Reference preview: the stage cost of (22) compares ``y(k+j|k)`` with ``y^d(k+j)``
-    and the governor (20) aims at ``y^d(k+N)`` (SPEC §8). False is the paper's formulation."""
+    and the governor (20) aims at ``y^d(k+N)`` (docs/qps.md). False is the paper's formulation."""
     scheduling: Literal["frozen", "predicted"] = "frozen"
     """LPV matrices of the prediction: ``frozen`` at ``x(k)`` (eq. (16), the paper) or
-    ``predicted`` along the previous plan shifted by one step (SPEC §8)."""
+    ``predicted`` along the previous plan shifted by one step (docs/qps.md#prediction)."""
     scheduling_iterations: Annotated[int, Field(ge=1, le=10)] = 1
     """Passes of the ``predicted`` scheduling per step (each re-schedules along the last
     pass's plan and solves again)."""

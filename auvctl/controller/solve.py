@@ -221,7 +221,7 @@ class CvxpySolve:
     Notes
     -----
     An ``optimal_inaccurate`` answer (Clarabel's "almost solved") is reported as
-    INACCURATE; the controllers use it only after checking its plan (SPEC §5). So is a
+    INACCURATE; the controllers use it only after checking its plan (docs/qps.md#checks). So is a
     ``user_limit`` one (the iteration or time limit reached, the last iterate kept): the
     same check decides, and a plan that fails it is re-solved once more accurately
     (`auvctl.controller.velocity_mpc.checked_answer`) before the step falls back.
@@ -276,7 +276,7 @@ class CvxpySolve:
                 warnings.simplefilter("ignore", UserWarning)
                 self._solve(problem, opts)
         except NUMERICAL_ERRORS as exc:
-            # SPEC §5: a failing solver does not end the run; anything else (a missing
+            # docs/qps.md#fallbacks: a failing solver does not end the run; anything else (a missing
             # parameter, a shape error: a bug) raises
             return SolveRecord(status=SolveStatus.ERROR, time=time.perf_counter() - t0,
                                message=f"{type(exc).__name__}: {exc}")

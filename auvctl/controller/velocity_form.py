@@ -3,7 +3,7 @@
 Both problems are written once in CVXPY with everything that changes per step as a
 ``cp.Parameter`` (they are DPP), compiled on the first solve and re-solved every step.
 
-Prediction, no state augmentation (SPEC §5), for ``j = 1..N``::
+Prediction, no state augmentation (docs/qps.md#prediction), for ``j = 1..N``::
 
     Delta x(k+j|k) = A Delta x(k+j-1|k) + B Delta tau(k+j-1|k),  Delta x(k|k) = Delta x(k)
     x(k+j|k)       = x(k) + sum_{l<=j} Delta x(k+l|k)              (running sum)

@@ -1,4 +1,4 @@
-"""Settings of the ``[estimator]`` section of a scenario (SPEC §8).
+"""Settings of the ``[estimator]`` section of a scenario (docs/scenario.md#estimator).
 
 The covariances of the extended Kalman filter (`auvctl.estimator.ekf`) are given as standard
 deviations per component (diagonal covariances), in the units of the state they belong to.
@@ -13,7 +13,7 @@ from pydantic import PositiveInt
 from auvctl.validation import NonNegativeVec6, PositiveVec6, StrictModel
 
 #: measurement standard deviations the filter assumes when the scenario has no measurement
-#: noise (exact sensors) and none are given: small against the S1 profile (SPEC §8), so the
+#: noise (exact sensors) and none are given: small against the S1 profile (docs/scenario.md), so the
 #: estimate follows the measurement, and large enough to keep the update well conditioned;
 #: also the floor under a measurement model's zero components (m, rad; m/s, rad/s)
 EXACT_SENSOR_STD_ETA = (1e-3, 1e-3, 1e-3, 1e-4, 1e-4, 1e-4)

@@ -26,7 +26,7 @@ from auvctl.controller.base import SolveRecord
 from auvctl.kinematics import Array
 from auvctl.ros import frames as fr
 
-#: the topics of SPEC §8, by role; each name is the ROS parameter ``topics.<role>``
+#: the topics of docs/ros.md, by role; each name is the ROS parameter ``topics.<role>``
 TOPICS = {
     "odometry": "odometry",
     "wrench": "wrench",
