@@ -1,6 +1,7 @@
-"""The compiled plant (`auvctl.plant_kernel`) against its definition, the numpy model of
-`Vehicle.state_derivative` stepped by `Plant.advance`'s numpy path, and the batched wave
-forces against `WaveModel.force`/`advance` step by step."""
+"""The compiled plant (`auvctl.plant_kernel`) against its numpy path (`Plant.advance` with
+``compiled=False``, the same `auvctl.dynamics.rk4_interval` in CPython) and against a plain
+numpy RK4 written here with the matrices of `Vehicle`, and the batched wave forces against
+`WaveModel.force`/`advance` step by step."""
 
 from __future__ import annotations
 

@@ -40,8 +40,8 @@ def plant_timing(replay: ReplayData) -> PlantTiming:
     Two paths of the same model, each with a fresh plant of the scenario: the one runs
     use (compiled, `auvctl.plant_kernel`, when numba is installed) and the numpy
     reference path (``AUVCTL_PLANT=numpy``: `auvctl.simulator.Plant` with
-    ``compiled=False``, RK4 on `Vehicle.state_derivative`). The first is timed on every
-    interval (its statistics); the ratio comes from the two taken in turn on each of the
+    ``compiled=False``, `auvctl.dynamics.rk4_interval` run in CPython). The first is timed
+    on every interval (its statistics); the ratio comes from the two taken in turn on each of the
     first `NUMPY_PLANT_INTERVALS` intervals, in blocks of `PLANT_BLOCK` (pairing, as the
     machine drifts).
 
