@@ -183,7 +183,8 @@ class Vehicle:
     D_coef : (6, 6) array
         Quadratic damping coefficients (negative numbers, Fossen's sign).
     data : VehicleData
-        The same numbers laid out for `auvctl.dynamics` (arrays and Python lists).
+        The same numbers laid out for `auvctl.dynamics` (arrays and Python lists), derived
+        from the fields above at construction, so `dataclasses.replace` recomputes it.
     """
 
     name: str
@@ -191,8 +192,14 @@ class Vehicle:
     M: Array = field(repr=False)
     M_inv: Array = field(repr=False)
     D_coef: Array = field(repr=False)
-    #: the numbers laid out for `auvctl.dynamics` (its arrays and lists)
-    data: VehicleData = field(repr=False, compare=False, default=None)
+    #: the numbers laid out for `auvctl.dynamics` (its arrays and lists), never passed in
+    data: VehicleData = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        rb = self.spec.rigid_body
+        # frozen: the derived field is set past the dataclass's __setattr__
+        object.__setattr__(self, "data", VehicleData(self.M, self.M_inv, self.D_coef,
+                                                     rb.W, rb.B, rb.r_g, rb.r_b))
 
     @classmethod
     def from_spec(cls, spec: VehicleFile) -> Vehicle:
@@ -206,8 +213,6 @@ class Vehicle:
             M=M,
             M_inv=M_inv,
             D_coef=D,
-            data=VehicleData(M, M_inv, D, spec.rigid_body.W, spec.rigid_body.B,
-                             spec.rigid_body.r_g, spec.rigid_body.r_b),
         )
 
     # --- model pieces (Appendix A) ---------------------------------------------------

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import re
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from auvctl import plant_kernel
 from auvctl.errors import InputError
 from auvctl.kinematics import kinematics_matrix, rotation_zyx, skew
 from auvctl.vehicle import DATA_DIR, coriolis_matrix_of, load_vehicle, rigid_body_mass
@@ -175,6 +177,33 @@ def test_state_derivative_defaults_mean_no_waves_no_current(vehicle):
         vehicle.state_derivative(x, tau),
         vehicle.state_derivative(x, tau, np.zeros(6), np.zeros(3)),
     )
+
+
+def test_a_replaced_vehicle_integrates_its_own_damping(vehicle):
+    # `Vehicle.data` is derived: a vehicle made by `dataclasses.replace` must not carry the
+    # old vehicle's numbers into the derivative or the plant's interval
+    heavy = replace(vehicle, D_coef=2 * vehicle.D_coef)
+    x0 = np.concatenate(([1.0, 2.0, 3.0, 0.1, -0.2, 0.3], [0.8, -0.3, 0.2, 0.1, -0.05, 0.2]))
+    tau = np.array([50.0, -20.0, 10.0, 1.0, -2.0, 3.0])
+
+    def matrix_form(v, x):  # eq. (12) with the matrices, no waves, no current
+        eta, nu = x[:6], x[6:]
+        rhs = tau - v.coriolis(nu) @ nu - v.damping(nu) @ nu - v.restoring(eta)
+        return np.concatenate((kinematics_matrix(eta) @ nu, np.linalg.solve(v.M, rhs)))
+
+    h = 0.01
+    for v in (vehicle, heavy):
+        np.testing.assert_allclose(v.state_derivative(x0, tau), matrix_form(v, x0),
+                                   rtol=1e-9, atol=1e-9)
+        k1 = matrix_form(v, x0)
+        k2 = matrix_form(v, x0 + h / 2 * k1)
+        k3 = matrix_form(v, x0 + h / 2 * k2)
+        k4 = matrix_form(v, x0 + h * k3)
+        rk4 = x0 + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        got = plant_kernel.advance(None, v.data, x0, tau, h, np.zeros((1, 6)), None,
+                                   True, True)
+        np.testing.assert_allclose(got, rk4, rtol=1e-9, atol=1e-12)
+    assert not np.allclose(heavy.state_derivative(x0, tau), vehicle.state_derivative(x0, tau))
 
 
 # --- loading files ---------------------------------------------------------------------
