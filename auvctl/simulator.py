@@ -63,7 +63,6 @@ class Plant:
     damping: bool = True
     compiled: bool = True
     compile_after: int = COMPILE_AFTER
-    _kernel_model: object = field(default=None, init=False, repr=False, compare=False)
     #: wall time spent in `advance` (s) and its number of calls (the bench's shares)
     advance_seconds: float = field(default=0.0, init=False, compare=False)
     advance_calls: int = field(default=0, init=False, compare=False)
@@ -84,7 +83,7 @@ class Plant:
 
     def _advance(self, x: Array, tau: Array, Ts: float, substeps: int) -> Array:
         use = self.compiled and self.advance_calls >= self.compile_after
-        kernel = self._kernel() if use else None
+        kernel = plant_kernel.interval_kernel() if use else None
         if kernel is not None:
             tw = self.waves.forces(substeps)  # the same stream, batched
         else:  # step by step, as a `WaveModel` subclass may define only these
@@ -98,13 +97,6 @@ class Plant:
             np.asarray(tau, dtype=float), float(Ts / substeps), tw,
             None if vc is None else np.asarray(vc, dtype=float),
             bool(self.restoring), bool(self.damping))
-
-    def _kernel(self):
-        """The compiled interval kernel, or None (numpy)."""
-        kernel = plant_kernel.interval_kernel()
-        if kernel is not None:
-            self._kernel_model = self.vehicle.data
-        return kernel
 
 
 SOLVER_FIELDS = ("status", "fallback", "time", "iterations", "objective")

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from cli_helpers import fresh_python
 
+from auvctl import plant_kernel
 from auvctl.environment import WaveModel, WaveParameters
 from auvctl.plant_kernel import interval_kernel
 from auvctl.simulator import COMPILE_AFTER, Plant
@@ -194,7 +195,15 @@ def test_a_short_run_never_imports_numba(tmp_path):
     assert fresh_python(code).strip() == "False"
 
 
-def test_the_plant_switches_to_the_kernel_after_compile_after_intervals(vehicle):
+def test_the_plant_switches_to_the_kernel_after_compile_after_intervals(vehicle, monkeypatch):
+    used = []  # per interval: was the compiled kernel passed in
+    advance = plant_kernel.advance
+
+    def recording(kernel, *args):
+        used.append(kernel is not None)
+        return advance(kernel, *args)
+
+    monkeypatch.setattr(plant_kernel, "advance", recording)
     p = _plant(vehicle, True, 0, True, False, None, True, True)
     p.compile_after = 3
     q = _plant(vehicle, False, 0, True, False, None, True, True)
@@ -202,4 +211,5 @@ def test_the_plant_switches_to_the_kernel_after_compile_after_intervals(vehicle)
     for _ in range(6):
         x, y = p.advance(x, np.ones(6), 0.1, 10), q.advance(y, np.ones(6), 0.1, 10)
         np.testing.assert_array_equal(x, y)
-    assert p._kernel_model is not None and q._kernel_model is None
+    # p and q alternate: p on numpy for 3 intervals, then compiled; q on numpy throughout
+    assert used[0::2] == [False] * 3 + [True] * 3 and not any(used[1::2])
