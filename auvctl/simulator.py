@@ -67,11 +67,6 @@ class Plant:
     advance_seconds: float = field(default=0.0, init=False, compare=False)
     advance_calls: int = field(default=0, init=False, compare=False)
 
-    def derivative(self, x: Array, tau: Array, tau_wave: Array) -> Array:
-        return self.vehicle.state_derivative(
-            x, tau, tau_wave, self.current_ned, restoring=self.restoring, damping=self.damping
-        )
-
     def advance(self, x: Array, tau: Array, Ts: float, substeps: int) -> Array:
         """Integrate over one control interval with ``tau`` held; returns ``x(k+1)``."""
         t0 = _time.perf_counter()

@@ -82,10 +82,14 @@ def test_plant_vehicle_file_replaces_the_plants_vehicle_only(tmp_path):
     nominal = build_run(load_scenario("case2_test1", calm))
     accel = np.linalg.solve(nominal.vehicle.M, -g)
     zero = np.zeros(12)
-    np.testing.assert_allclose(heavy.plant.derivative(zero, zero[:6], zero[:6])[6:], accel,
+
+    def derivative(plant):  # the plant's eq. (12) at rest, as it integrates it
+        return plant.vehicle.state_derivative(zero, zero[:6], zero[:6], plant.current_ned,
+                                              restoring=plant.restoring, damping=plant.damping)
+
+    np.testing.assert_allclose(derivative(heavy.plant)[6:], accel, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(derivative(nominal.plant)[6:], accel * (W - B) / net,
                                rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(nominal.plant.derivative(zero, zero[:6], zero[:6])[6:],
-                               accel * (W - B) / net, rtol=1e-12, atol=1e-12)
     # the controller's model is the scenario's vehicle in both
     assert heavy.vehicle.spec == nominal.vehicle.spec and heavy.vehicle.name == "Naminow-D"
     assert not np.array_equal(res.eta, run_scenario(load_scenario("case2_test1", calm),
