@@ -166,7 +166,7 @@ def test_the_plants_interval_is_rk4_of_the_matrix_form(vehicle):
 def test_the_filters_compiled_derivative_and_jacobian(vehicle, ekf_kernels):
     from auvctl.estimator import ekf
 
-    _, _, derivative, jacobian = ekf_kernels
+    derivative, jacobian = ekf_kernels.derivative, ekf_kernels.jacobian
     M, Minv, d_i, d_j, d_v, g_par = vehicle.data.arrays
     rng = np.random.default_rng(3)
     for x in states(3, 4):
@@ -197,7 +197,7 @@ def test_the_fast_paths_lpv_model_is_lpv_model(vehicle):
     Ts = 0.1
     for x in states(4):
         want = lpv_model(vehicle, x, Ts)
-        got, far = fk.frozen_model(ks[5], vehicle, x, Ts, Ts * vehicle.M_inv)
+        got, far = fk.frozen_model(ks.lpv, vehicle, x, Ts, Ts * vehicle.M_inv)
         for name in ("TsJ1", "TsJ2", "Ad"):
             close(getattr(got, name), getattr(want, name))
         sigma = np.linalg.svd(want.Ad, compute_uv=False)[-1]

@@ -44,7 +44,8 @@ derivative and the Jacobian to `auvctl.vehicle.Vehicle.state_derivative`.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from collections.abc import Callable
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
@@ -199,21 +200,34 @@ def _update(s, P, z, Rd):  # pragma: no cover - also compiled
     return s, 0.5 * (P_new + P_new.T)
 
 
-#: the kernels in CPython, in the order of `_compile`'s tuple
-_PYTHON = (_predict, _update, _derivative, _jacobian)
+class FilterKernels(NamedTuple):
+    """The filter's per-step functions, by name: compiled, or the CPython ones."""
+
+    #: `_predict`: the mean by RK4 sub-steps, the covariance by ``Phi P Phi^T + Q``
+    predict: Callable
+    #: `_update`: the Joseph-form measurement update
+    update: Callable
+    #: `_derivative`: the continuous model ``f(s, tau)``
+    derivative: Callable
+    #: `_jacobian`: ``df/ds``
+    jacobian: Callable
 
 
-def _compile() -> tuple:
+#: the kernels in CPython
+_PYTHON = FilterKernels(_predict, _update, _derivative, _jacobian)
+
+
+def _compile() -> FilterKernels:
     """numba-compile the filter's kernels (cached by `auvctl.jit`'s rules)."""
-    return compile_kernels(_PYTHON)
+    return FilterKernels(*compile_kernels(_PYTHON))
 
 
 _kernels = LazyKernel("the compiled filter", ENV_VAR, _compile, "the numpy filter")
 
 
-def kernels() -> tuple:
-    """``(predict, update, derivative, jacobian)``: compiled, or the CPython functions when
-    numba is missing or failed, or ``AUVCTL_EKF=numpy``."""
+def kernels() -> FilterKernels:
+    """The filter's functions: compiled, or the CPython functions when numba is missing or
+    failed, or ``AUVCTL_EKF=numpy``."""
     compiled = _kernels.get()
     return _PYTHON if compiled is None else compiled
 
@@ -312,15 +326,16 @@ class ExtendedKalmanFilter:
     def derivative(self, s: Array, tau: Array) -> Array:
         """The filter's continuous model ``f(s, tau)`` (18,) (for tests and diagnostics)."""
         out = np.empty(N_STATES)
-        kernels()[2](np.asarray(s, dtype=float), np.asarray(tau, dtype=float), self._M,
-                     self._Minv, self._d_i, self._d_j, self._d_v, self._g_par,
-                     np.empty((3, 6)), out)
+        kernels().derivative(np.asarray(s, dtype=float), np.asarray(tau, dtype=float),
+                             self._M, self._Minv, self._d_i, self._d_j, self._d_v, self._g_par,
+                             np.empty((3, 6)), out)
         return out
 
     def jacobian(self, s: Array) -> Array:
         """``df/ds`` (18, 18) at ``s`` (for tests and diagnostics)."""
         F = np.empty((N_STATES, N_STATES))
-        kernels()[3](np.asarray(s, dtype=float), self._M, self._Minv, self._Dc, self._g_par, F)
+        kernels().jacobian(np.asarray(s, dtype=float), self._M, self._Minv, self._Dc,
+                           self._g_par, F)
         return F
 
     def start(self, z: Array) -> Array:
@@ -332,14 +347,14 @@ class ExtendedKalmanFilter:
 
     def predict(self, tau_prev: Array) -> None:
         """``s(k|k-1)``, ``P(k|k-1)`` from the last estimate with ``tau(k-1)`` held."""
-        self.state, self.covariance = kernels()[0](
+        self.state, self.covariance = kernels().predict(
             self.state.copy(), self.covariance, np.asarray(tau_prev, dtype=float), self.Ts,
             self.substeps, self.Q, self._M, self._Minv, self._Dc, self._d_i, self._d_j,
             self._d_v, self._g_par)
 
     def correct(self, z: Array) -> None:
         """Joseph-form measurement update with ``z(k)`` (12,)."""
-        self.state, self.covariance = kernels()[1](
+        self.state, self.covariance = kernels().update(
             self.state, self.covariance, np.asarray(z, dtype=float), self.R_diag)
 
     def update(self, k: int, z: Array, tau_prev: Array) -> Array:
