@@ -30,6 +30,7 @@ in the order they are added; ``g_par = [W - B, x_g W - x_b B, y_g W - y_b B, z_g
 from __future__ import annotations
 
 import math
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -47,6 +48,24 @@ def restoring_parameters(W: float, B: float, r_g, r_b) -> list[float]:
     return [W - B, r_g[0] * W - r_b[0] * B, r_g[1] * W - r_b[1] * B, r_g[2] * W - r_b[2] * B]
 
 
+class ModelNumbers(NamedTuple):
+    """The vehicle's model as the functions of this module take it (module docstring), in
+    their argument order."""
+
+    #: mass matrix ``M`` (6, 6)
+    M: Any
+    #: ``M^-1`` (6, 6)
+    Minv: Any
+    #: rows of the non-zero entries of ``D_coef``, row by row (the order they are added in)
+    d_i: Any
+    #: their columns
+    d_j: Any
+    #: their values ``D_coef[i, j]`` (negative, Fossen's sign)
+    d_v: Any
+    #: `restoring_parameters` (N, N m)
+    g_par: Any
+
+
 class VehicleData:
     """A vehicle's numbers laid out for the functions of this module: arrays for compiled
     code (`arrays`), Python lists for CPython (`python`).
@@ -62,10 +81,10 @@ class VehicleData:
 
     Attributes
     ----------
-    arrays, python : tuple
+    arrays, python : ModelNumbers
         ``(M, Minv, d_i, d_j, d_v, g_par)``: ``d_i, d_j, d_v`` the non-zero entries of
         ``D_coef`` row by row (the order they are added in), ``g_par`` of
-        `restoring_parameters`.
+        `restoring_parameters`; numpy arrays in `arrays`, lists in `python`.
     """
 
     def __init__(self, M, M_inv, D_coef, W: float, B: float, r_g, r_b) -> None:
@@ -73,12 +92,13 @@ class VehicleData:
         ent = [(i, j, float(D_coef[i, j])) for i in range(6) for j in range(6)
                if D_coef[i, j] != 0]
         d_i, d_j, d_v = [e[0] for e in ent], [e[1] for e in ent], [e[2] for e in ent]
-        self.python = (np.asarray(M).tolist(), np.asarray(M_inv).tolist(), d_i, d_j, d_v,
-                       g_par)
-        self.arrays = (np.ascontiguousarray(M, dtype=float),
-                       np.ascontiguousarray(M_inv, dtype=float),
-                       np.array(d_i, dtype=np.int64), np.array(d_j, dtype=np.int64),
-                       np.array(d_v, dtype=float), np.array(g_par))
+        self.python = ModelNumbers(np.asarray(M).tolist(), np.asarray(M_inv).tolist(), d_i,
+                                   d_j, d_v, g_par)
+        self.arrays = ModelNumbers(np.ascontiguousarray(M, dtype=float),
+                                   np.ascontiguousarray(M_inv, dtype=float),
+                                   np.array(d_i, dtype=np.int64),
+                                   np.array(d_j, dtype=np.int64),
+                                   np.array(d_v, dtype=float), np.array(g_par))
 
 
 def trig(phi, theta, psi):  # pragma: no cover - also compiled

@@ -291,11 +291,10 @@ class Vehicle:
         """
         # `auvctl.dynamics` on Python floats: this runs 40 times per control step, and on
         # 6-vectors plain floats are several times faster than numpy calls
-        M, Minv, d_i, d_j, d_v, g_par = self.data.python
         out = np.empty(12)
         tw = _ZERO6 if tau_wave is None else tau_wave.tolist()
         vc = _ZERO3 if current_ned is None else [float(c) for c in current_ned[:3]]
-        dynamics.state_derivative(x.tolist(), tau.tolist(), tw, M, Minv, d_i, d_j, d_v, g_par,
+        dynamics.state_derivative(x.tolist(), tau.tolist(), tw, *self.data.python,
                                   vc, current_ned is not None, restoring, damping,
                                   [[0.0] * 6, [0.0] * 6, [0.0] * 6], out)
         return out

@@ -288,8 +288,9 @@ class ExtendedKalmanFilter:
         self.Q = np.diag(process_std**2)
         self.R_diag = measurement_std**2
         self.P0_disturbance = initial_std_disturbance**2
-        self._M, self._Minv, self._d_i, self._d_j, self._d_v, self._g_par = \
-            vehicle.data.arrays
+        m = vehicle.data.arrays
+        self._M, self._Minv, self._g_par = m.M, m.Minv, m.g_par
+        self._d_i, self._d_j, self._d_v = m.d_i, m.d_j, m.d_v
         self._Dc = np.ascontiguousarray(vehicle.D_coef, dtype=float)
         self.state = np.zeros(N_STATES)
         self.covariance = np.zeros((N_STATES, N_STATES))
