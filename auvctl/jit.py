@@ -94,8 +94,16 @@ def _bound(f: types.FunctionType, compiled: dict[int, Any], package: str
         for a, g in attrs.items():
             setattr(stand_in, a, compiled[id(g)])
         glob[name] = stand_in
-    out = types.FunctionType(f.__code__, glob, f.__name__, f.__defaults__)
-    out.__qualname__, out.__module__ = f.__qualname__, f.__module__
+    return _copy(f, glob)
+
+
+def _copy(f: types.FunctionType, glob: dict[str, Any], name: str | None = None
+          ) -> types.FunctionType:
+    """``f``'s code with the globals ``glob``, named ``name`` (default: as ``f``, its
+    qualified name too), in ``f``'s module."""
+    out = types.FunctionType(f.__code__, glob, name or f.__name__, f.__defaults__)
+    out.__qualname__ = f.__qualname__ if name is None else name
+    out.__module__ = f.__module__
     return out
 
 
@@ -105,9 +113,7 @@ def rebound(f: types.FunctionType, name: str, **callees: types.FunctionType
     functions (the same code calling another callee), in CPython and for
     `compile_kernels` (which compiles the new callees with it). The name keeps numba's
     cache of the copy apart from the original's."""
-    out = types.FunctionType(f.__code__, dict(f.__globals__, **callees), name, f.__defaults__)
-    out.__qualname__, out.__module__ = name, f.__module__
-    return out
+    return _copy(f, dict(f.__globals__, **callees), name)
 
 
 def source_hash(functions: Sequence[types.FunctionType]) -> str:
