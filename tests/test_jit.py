@@ -140,8 +140,9 @@ def test_a_failing_numba_leaves_the_numpy_filter(vehicle, monkeypatch):
         raise RuntimeError("LLVM is broken here")
 
     monkeypatch.setattr(ekf, "_kernels", LazyKernel("the compiled filter", ekf.ENV_VAR,
-                                                    broken, "the numpy filter"))
-    with pytest.warns(RuntimeWarning, match="the numpy filter"):
+                                                    broken,
+                                                    "the filter's CPython functions"))
+    with pytest.warns(RuntimeWarning, match="the filter's CPython functions"):
         assert ekf.kernels() is ekf._PYTHON
     f = ekf.ExtendedKalmanFilter(vehicle, 0.1, np.full(18, 1e-3), np.full(12, 1e-2),
                                  np.full(6, 10.0), substeps=2)

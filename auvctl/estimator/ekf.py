@@ -64,8 +64,6 @@ if TYPE_CHECKING:
 
 N_STATES = 18
 N_MEASURED = 12
-#: indices of the angles in the measurement (their innovations are wrapped)
-ANGLES = (3, 4, 5)
 #: ``AUVCTL_EKF=numpy`` runs the filter's arithmetic in CPython instead of compiled
 ENV_VAR = "AUVCTL_EKF"
 
@@ -222,7 +220,8 @@ def _compile() -> FilterKernels:
     return FilterKernels(*compile_kernels(_PYTHON))
 
 
-_kernels = LazyKernel("the compiled filter", ENV_VAR, _compile, "the numpy filter")
+_kernels = LazyKernel("the compiled filter", ENV_VAR, _compile,
+                      "the filter's CPython functions")
 
 
 def kernels() -> FilterKernels:
@@ -398,9 +397,8 @@ def measurement_std(s: Scenario) -> Array:
     """
     e = s.estimator
     floor = np.concatenate((EXACT_SENSOR_STD_ETA, EXACT_SENSOR_STD_NU))
-    meas = getattr(s, "measurement", None)
-    if meas is not None and getattr(meas, "enabled", False):
-        derived = np.maximum(np.asarray(meas.noise_std(), dtype=float), floor)
+    if s.measurement.enabled:
+        derived = np.maximum(np.asarray(s.measurement.noise_std(), dtype=float), floor)
     else:
         derived = floor
     out = derived.copy()
