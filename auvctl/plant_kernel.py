@@ -42,14 +42,14 @@ def interval_kernel():
     return _kernel.get()
 
 
-def advance(kernel, km: dynamics.VehicleData, x: Array, tau: Array, h: float, tw: Array,
+def advance(kernel, vehicle_data: dynamics.VehicleData, x: Array, tau: Array, h: float, tw: Array,
             current_ned: Array | None, restoring: bool, damping: bool) -> Array:
     """One control interval, through the compiled kernel or (``kernel`` None) in CPython.
 
     Parameters
     ----------
     kernel : the compiled function of `interval_kernel`, or None
-    km : VehicleData
+    vehicle_data : VehicleData
         The vehicle's numbers (``Vehicle.data``).
     x : (12,) array
     tau : (6,) array
@@ -72,12 +72,12 @@ def advance(kernel, km: dynamics.VehicleData, x: Array, tau: Array, h: float, tw
         scratch = [[0.0] * 12 for _ in range(6)]
         dynamics.rk4_interval(np.asarray(x, dtype=float).tolist(),
                               np.asarray(tau, dtype=float).tolist(), h, tw.shape[0],
-                              tw.tolist(), *km.python, vc, use_current, restoring, damping,
-                              scratch, [[0.0] * 6 for _ in range(3)])
+                              tw.tolist(), *vehicle_data.python, vc, use_current, restoring,
+                              damping, scratch, [[0.0] * 6 for _ in range(3)])
         return np.array(scratch[0])
     vc = current_ned if use_current else _ZERO3
     scratch = np.empty((6, 12))
-    kernel(x, tau, h, tw.shape[0], tw, *km.arrays, vc, use_current, restoring, damping,
+    kernel(x, tau, h, tw.shape[0], tw, *vehicle_data.arrays, vc, use_current, restoring, damping,
            scratch, np.empty((3, 6)))
     return scratch[0].copy()
 

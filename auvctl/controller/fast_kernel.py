@@ -21,9 +21,9 @@ repeated products instead of squaring), so the numbers agree with the reference 
 rounding (~1e-15 relative; the tests hold them to 1e-12), not bit for bit. The default path
 never imports this module.
 
-The compiled code is cached on disk as `auvctl.plant_kernel`'s (``cache=True``, compiled in
-memory when no cache folder is writable); ``AUVCTL_CONTROLLER_KERNEL=numpy`` selects the
-numpy reference.
+The compiled code is cached on disk by `auvctl.jit`'s rules (a folder per hash of the
+sources of the kernels and their callees; compiled in memory when no folder is writable);
+``AUVCTL_CONTROLLER_KERNEL=numpy`` selects the numpy reference.
 """
 
 from __future__ import annotations
