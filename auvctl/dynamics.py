@@ -30,12 +30,21 @@ in the order they are added; ``g_par = [W - B, x_g W - x_b B, y_g W - y_b B, z_g
 from __future__ import annotations
 
 import math
-from typing import Any, NamedTuple
+from collections.abc import Sequence
+from typing import NamedTuple, TypeAlias
 
 import numpy as np
 
+#: a vector as these functions take it: a 1-D array or a list of floats
+Vector: TypeAlias = np.ndarray | list[float]
+#: a matrix, indexed ``A[i][j]``: a 2-D array or nested lists
+Matrix: TypeAlias = np.ndarray | list[list[float]]
+#: row or column indices (of the damping's entries)
+Indices: TypeAlias = np.ndarray | list[int]
 
-def restoring_parameters(W: float, B: float, r_g, r_b) -> list[float]:
+
+def restoring_parameters(W: float, B: float, r_g: Sequence[float], r_b: Sequence[float]
+                         ) -> list[float]:
     """``g_par = [W - B, r_g W - r_b B]`` (N, N m, 4 numbers) of `restoring_force`.
 
     Parameters
@@ -52,18 +61,18 @@ class ModelNumbers(NamedTuple):
     """The vehicle's model as the functions of this module take it (module docstring), in
     their argument order."""
 
-    #: mass matrix ``M`` (6, 6)
-    M: Any
+    #: mass matrix ``M`` (6, 6), kg and kg m^2
+    M: Matrix
     #: ``M^-1`` (6, 6)
-    Minv: Any
+    Minv: Matrix
     #: rows of the non-zero entries of ``D_coef``, row by row (the order they are added in)
-    d_i: Any
+    d_i: Indices
     #: their columns
-    d_j: Any
+    d_j: Indices
     #: their values ``D_coef[i, j]`` (negative, Fossen's sign)
-    d_v: Any
+    d_v: Vector
     #: `restoring_parameters` (N, N m)
-    g_par: Any
+    g_par: Vector
 
 
 class VehicleData:
@@ -87,7 +96,8 @@ class VehicleData:
         `restoring_parameters`; numpy arrays in `arrays`, lists in `python`.
     """
 
-    def __init__(self, M, M_inv, D_coef, W: float, B: float, r_g, r_b) -> None:
+    def __init__(self, M: np.ndarray, M_inv: np.ndarray, D_coef: np.ndarray, W: float,
+                 B: float, r_g: Sequence[float], r_b: Sequence[float]) -> None:
         g_par = restoring_parameters(W, B, r_g, r_b)
         ent = [(i, j, float(D_coef[i, j])) for i in range(6) for j in range(6)
                if D_coef[i, j] != 0]
@@ -101,21 +111,27 @@ class VehicleData:
                                    np.array(d_v, dtype=float), np.array(g_par))
 
 
-def trig(phi, theta, psi):  # pragma: no cover - also compiled
-    """``(cos phi, sin phi, cos theta, sin theta, cos psi, sin psi)``."""
+def trig(phi: float, theta: float, psi: float
+         ) -> tuple[float, float, float, float, float, float]:  # pragma: no cover - also compiled
+    """``(cos phi, sin phi, cos theta, sin theta, cos psi, sin psi)`` of the Euler angles
+    (rad)."""
     return (math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta), math.cos(psi),
             math.sin(psi))
 
 
-def rotation(cf, sf, ct, st, cp, sp):  # pragma: no cover - also compiled
-    """``J1(eta) = R_zyx`` row by row, 9 numbers (`auvctl.kinematics.rotation_zyx`)."""
+def rotation(cf: float, sf: float, ct: float, st: float, cp: float, sp: float
+             ) -> tuple[float, ...]:  # pragma: no cover - also compiled
+    """``J1(eta) = R_zyx`` row by row, 9 numbers, dimensionless
+    (`auvctl.kinematics.rotation_zyx`), from the cosines and sines of `trig`."""
     return (cp * ct, -sp * cf + cp * st * sf, sp * sf + cp * cf * st,
             sp * ct, cp * cf + sf * st * sp, -cp * sf + st * sp * cf,
             -st, ct * sf, ct * cf)
 
 
-def euler_rate_matrix(cf, sf, ct, tt):  # pragma: no cover - also compiled
-    """``J2(eta) = T_zyx`` row by row, 9 numbers (`auvctl.kinematics.euler_rate_zyx`), with
+def euler_rate_matrix(cf: float, sf: float, ct: float, tt: float
+                      ) -> tuple[float, ...]:  # pragma: no cover - also compiled
+    """``J2(eta) = T_zyx`` row by row, 9 numbers, dimensionless
+    (`auvctl.kinematics.euler_rate_zyx`), with
     ``tt = tan(theta)`` as the caller computes it (``st / ct`` or ``math.tan``, which may
     differ in the last bit)."""
     return (1.0, sf * tt, cf * tt,
@@ -123,7 +139,8 @@ def euler_rate_matrix(cf, sf, ct, tt):  # pragma: no cover - also compiled
             0.0, sf / ct, cf / ct)
 
 
-def kinematics(nu, R, cf, sf, ct, st, out):  # pragma: no cover - also compiled
+def kinematics(nu: Vector, R: Sequence[float], cf: float, sf: float, ct: float, st: float,
+               out: Vector) -> None:  # pragma: no cover - also compiled
     """``out[:6] = J(eta) nu`` (m/s, rad/s) with ``R`` of `rotation`."""
     u, v, w, p, q, r = nu[0], nu[1], nu[2], nu[3], nu[4], nu[5]
     out[0] = R[0] * u + R[1] * v + R[2] * w
@@ -135,7 +152,8 @@ def kinematics(nu, R, cf, sf, ct, st, out):  # pragma: no cover - also compiled
     out[5] = (sf * q + cf * r) / ct
 
 
-def relative_velocity(x, R, vc, use_current, nr):  # pragma: no cover - also compiled
+def relative_velocity(x: Vector, R: Sequence[float], vc: Vector, use_current: bool,
+                      nr: Vector) -> None:  # pragma: no cover - also compiled
     """``nr = nu_r = nu - [J1^T v_c; 0]`` (6, m/s and rad/s) from the state ``x`` (12)."""
     ur, vr, wr = x[6], x[7], x[8]
     if use_current:
@@ -146,8 +164,9 @@ def relative_velocity(x, R, vc, use_current, nr):  # pragma: no cover - also com
     nr[0], nr[1], nr[2], nr[3], nr[4], nr[5] = ur, vr, wr, x[9], x[10], x[11]
 
 
-def mat_vec(A, b, out):  # pragma: no cover - also compiled
-    """``out = A b`` for a (6, 6) ``A``, each row summed left to right from 0."""
+def mat_vec(A: Matrix, b: Vector, out: Vector) -> None:  # pragma: no cover - also compiled
+    """``out = A b`` (6,) for a (6, 6) ``A``, each row summed left to right from 0 (units
+    those of the product)."""
     for i in range(6):
         acc = 0.0
         for j in range(6):
@@ -155,8 +174,10 @@ def mat_vec(A, b, out):  # pragma: no cover - also compiled
         out[i] = acc
 
 
-def coriolis_force(nu, a, f):  # pragma: no cover - also compiled
-    """``f -= C(nu) nu`` with ``a = M nu``: ``C(nu) nu = [nu2 x a1; nu1 x a1 + nu2 x a2]``."""
+def coriolis_force(nu: Vector, a: Vector, f: Vector
+                   ) -> None:  # pragma: no cover - also compiled
+    """``f -= C(nu) nu`` (N, N m) with ``a = M nu`` (kg m/s, kg m^2/s):
+    ``C(nu) nu = [nu2 x a1; nu1 x a1 + nu2 x a2]``."""
     u, v, w, p, q, r = nu[0], nu[1], nu[2], nu[3], nu[4], nu[5]
     f[0] -= q * a[2] - r * a[1]
     f[1] -= r * a[0] - p * a[2]
@@ -166,9 +187,9 @@ def coriolis_force(nu, a, f):  # pragma: no cover - also compiled
     f[5] -= u * a[1] - v * a[0] + p * a[4] - q * a[3]
 
 
-def coriolis_matrix(a, C):  # pragma: no cover - also compiled
-    """``C(nu)`` (6, 6) into ``C`` from ``a = M nu``: the blocks ``-S(a1)``, ``-S(a1)``,
-    ``-S(a2)`` written, the rest left as it is (zero it first)."""
+def coriolis_matrix(a: Vector, C: Matrix) -> None:  # pragma: no cover - also compiled
+    """``C(nu)`` (6, 6; kg m/s, kg m^2/s) into ``C`` from ``a = M nu``: the blocks
+    ``-S(a1)``, ``-S(a1)``, ``-S(a2)`` written, the rest left as it is (zero it first)."""
     for blk in range(3):  # (rows, columns, part of a) of the three -S(.) blocks
         r0 = 0 if blk == 0 else 3
         c0 = 0 if blk == 1 else 3
@@ -181,8 +202,10 @@ def coriolis_matrix(a, C):  # pragma: no cover - also compiled
         C[r0 + 2][c0 + 1] = -a[o + 0]
 
 
-def coriolis_damping(M, Dc, nu, C, D):  # pragma: no cover - also compiled
-    """``C(nu)`` into ``C`` and ``D(nu)`` into ``D`` (6, 6 each; ``Dc`` is ``D_coef``)."""
+def coriolis_damping(M: Matrix, Dc: Matrix, nu: Vector, C: Matrix, D: Matrix
+                     ) -> None:  # pragma: no cover - also compiled
+    """``C(nu)`` into ``C`` and ``D(nu)`` into ``D`` (6, 6 each; ``Dc`` is ``D_coef``) at
+    the body velocity ``nu`` (m/s, rad/s)."""
     a = np.empty(6)
     mat_vec(M, nu, a)
     for i in range(6):
@@ -192,21 +215,23 @@ def coriolis_damping(M, Dc, nu, C, D):  # pragma: no cover - also compiled
     damping_matrix(Dc, nu, D)
 
 
-def damping_force(nu, d_i, d_j, d_v, f):  # pragma: no cover - also compiled
-    """``f -= D(nu) nu``, i.e. ``f += D_coef (|nu| * nu)``, entry by entry."""
+def damping_force(nu: Vector, d_i: Indices, d_j: Indices, d_v: Vector, f: Vector
+                  ) -> None:  # pragma: no cover - also compiled
+    """``f -= D(nu) nu`` (N, N m), i.e. ``f += D_coef (|nu| * nu)``, entry by entry."""
     for e in range(len(d_i)):
         n = nu[d_j[e]]
         f[d_i[e]] += d_v[e] * (abs(n) * n)
 
 
-def damping_matrix(Dc, nu, D):  # pragma: no cover - also compiled
-    """``D(nu) = -D_coef diag(|nu|)`` (6, 6) into ``D``."""
+def damping_matrix(Dc: Matrix, nu: Vector, D: Matrix) -> None:  # pragma: no cover - also compiled
+    """``D(nu) = -D_coef diag(|nu|)`` (6, 6; N s/m, N m s/rad and mixed) into ``D``."""
     for i in range(6):
         for j in range(6):
             D[i][j] = -Dc[i][j] * abs(nu[j])
 
 
-def restoring_force(g_par, cf, sf, ct, st, f):  # pragma: no cover - also compiled
+def restoring_force(g_par: Vector, cf: float, sf: float, ct: float, st: float, f: Vector
+                    ) -> None:  # pragma: no cover - also compiled
     """``f -= g(eta)`` (N, N m): `auvctl.vehicle.Vehicle.restoring` (Fossen's roll row)."""
     WB, gx, gy, gz = g_par[0], g_par[1], g_par[2], g_par[3]
     f[0] -= WB * st
@@ -217,7 +242,8 @@ def restoring_force(g_par, cf, sf, ct, st, f):  # pragma: no cover - also compil
     f[5] -= -gx * ct * sf - gy * st
 
 
-def restoring_jacobian(g_par, cf, sf, ct, st, G):  # pragma: no cover - also compiled
+def restoring_jacobian(g_par: Vector, cf: float, sf: float, ct: float, st: float, G: Matrix
+                       ) -> None:  # pragma: no cover - also compiled
     """``-dg/dphi`` and ``-dg/dtheta`` into columns 3 and 4 of ``G`` (6 rows; N, N m per rad)."""
     dWB, gx, gy, gz = g_par[0], g_par[1], g_par[2], g_par[3]
     G[1][3] = dWB * ct * cf
@@ -233,9 +259,10 @@ def restoring_jacobian(g_par, cf, sf, ct, st, G):  # pragma: no cover - also com
     G[5][4] = -(gx * st * sf - gy * ct)
 
 
-def kinematics_jacobian(nu, cf, sf, ct, st, cp, sp, F):  # pragma: no cover - also compiled
-    """``d(J(eta) nu)/d(phi, theta, psi)`` into rows 0-5, columns 3-5 of ``F`` (the
-    others of those columns are not written)."""
+def kinematics_jacobian(nu: Vector, cf: float, sf: float, ct: float, st: float, cp: float,
+                        sp: float, F: Matrix) -> None:  # pragma: no cover - also compiled
+    """``d(J(eta) nu)/d(phi, theta, psi)`` (m/s and rad/s per rad) into rows 0-5, columns
+    3-5 of ``F`` (the others of those columns are not written)."""
     u, v, w, q, r = nu[0], nu[1], nu[2], nu[4], nu[5]
     tt = st / ct
     F[0][3] = (sp * sf + cp * st * cf) * v + (sp * cf - cp * sf * st) * w
@@ -253,8 +280,9 @@ def kinematics_jacobian(nu, cf, sf, ct, st, cp, sp, F):  # pragma: no cover - al
     F[5][4] = (sf * q + cf * r) * st / (ct * ct)
 
 
-def forces(nu, a, tau, tw, d_i, d_j, d_v, g_par, cf, sf, ct, st, restoring, damping, f
-           ):  # pragma: no cover - also compiled
+def forces(nu: Vector, a: Vector, tau: Vector, tw: Vector, d_i: Indices, d_j: Indices,
+           d_v: Vector, g_par: Vector, cf: float, sf: float, ct: float, st: float,
+           restoring: bool, damping: bool, f: Vector) -> None:  # pragma: no cover - also compiled
     """``f = tau - C(nu) nu - D(nu) nu - g(eta) + tw`` (N, N m), summed in this order, with
     ``a = M nu`` and the trigonometry of `trig`: the plant's forces."""
     for i in range(6):
@@ -268,8 +296,10 @@ def forces(nu, a, tau, tw, d_i, d_j, d_v, g_par, cf, sf, ct, st, restoring, damp
         f[i] += tw[i]
 
 
-def filter_forces(nu, a, tau, d, d_i, d_j, d_v, g_par, cf, sf, ct, st, restoring, damping, f
-                  ):  # pragma: no cover - also compiled
+def filter_forces(nu: Vector, a: Vector, tau: Vector, d: Vector, d_i: Indices, d_j: Indices,
+                  d_v: Vector, g_par: Vector, cf: float, sf: float, ct: float, st: float,
+                  restoring: bool, damping: bool, f: Vector
+                  ) -> None:  # pragma: no cover - also compiled
     """The forces of `forces` with the disturbance ``d`` as ``tw``, rounded as the
     extended Kalman filter has always summed them (its logs depend on it):
     ``f = (tau + d) - C(nu) nu - g(eta) - D(nu) nu``, ``D(nu) nu`` entry by entry as the
@@ -289,20 +319,36 @@ def filter_forces(nu, a, tau, d, d_i, d_j, d_v, g_par, cf, sf, ct, st, restoring
             f[d_i[e]] -= -d_v[e] * abs(n) * n
 
 
-def state_derivative(x, tau, tw, M, Minv, d_i, d_j, d_v, g_par, vc, use_current, restoring,
-                     damping, work, out):  # pragma: no cover - also compiled
+def state_derivative(x: Vector, tau: Vector, tw: Vector, M: Matrix, Minv: Matrix,
+                     d_i: Indices, d_j: Indices, d_v: Vector, g_par: Vector, vc: Vector,
+                     use_current: bool, restoring: bool, damping: bool, work: Matrix,
+                     out: Vector) -> None:  # pragma: no cover - also compiled
     """``out = x'`` (12) of eq. (12) (`auvctl.vehicle.Vehicle.state_derivative`), the
     forces of `forces`.
 
     Parameters
     ----------
-    x : (12,) state ``[eta; nu]`` (m, rad, m/s, rad/s)
-    tau, tw : (6,) input and wave force (N, N m)
-    M, Minv, d_i, d_j, d_v, g_par : the model (module docstring)
-    vc : (3,) earth-frame current (m/s), used when ``use_current``
-    restoring, damping : bool, switch ``g(eta)``, ``D(nu)``
-    work : (3, 6) scratch: ``nu_r``, ``M nu_r``, the forces
-    out : (12,) written
+    x : (12,) array or list
+        State ``[eta; nu]`` (m, rad, m/s, rad/s).
+    tau, tw : (6,) arrays or lists
+        Input and wave force (N, N m).
+    M, Minv : (6, 6) arrays or nested lists
+        Mass matrix (kg, kg m^2) and its inverse.
+    d_i, d_j, d_v : arrays or lists
+        The non-zero entries of ``D_coef`` (module docstring; ``d_v`` in N or N m per
+        (m/s or rad/s)^2, Fossen's sign).
+    g_par : (4,) array or list
+        `restoring_parameters` (N, N m).
+    vc : (3,) array or list
+        Earth-frame current (m/s), read only when ``use_current``.
+    use_current : bool
+        Whether ``vc`` acts.
+    restoring, damping : bool
+        Switch ``g(eta)`` and ``D(nu)``.
+    work : (3, 6) array or nested lists
+        Scratch: ``nu_r``, ``M nu_r``, the forces.
+    out : (12,) array or list
+        Written with ``x'`` (m/s, rad/s, m/s^2, rad/s^2).
     """
     cf, sf, ct, st, cp, sp = trig(x[3], x[4], x[5])
     R = rotation(cf, sf, ct, st, cp, sp)
@@ -318,8 +364,10 @@ def state_derivative(x, tau, tw, M, Minv, d_i, d_j, d_v, g_par, vc, use_current,
         out[6 + i] = acc
 
 
-def rk4_interval(x0, tau, h, substeps, tw, M, Minv, d_i, d_j, d_v, g_par, vc, use_current,
-                 restoring, damping, scratch, work):  # pragma: no cover - also compiled
+def rk4_interval(x0: Vector, tau: Vector, h: float, substeps: int, tw: Matrix, M: Matrix,
+                 Minv: Matrix, d_i: Indices, d_j: Indices, d_v: Vector, g_par: Vector,
+                 vc: Vector, use_current: bool, restoring: bool, damping: bool,
+                 scratch: Matrix, work: Matrix) -> None:  # pragma: no cover - also compiled
     """Classical RK4 of `state_derivative` over ``substeps`` steps ``h`` (s), ``tau`` held
     and ``tw[s]`` (N, N m) on sub-step ``s``; the state after them is left in ``scratch[0]``.
 
