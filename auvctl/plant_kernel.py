@@ -18,6 +18,8 @@ start, never an error.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from auvctl import dynamics
@@ -28,7 +30,7 @@ from auvctl.kinematics import Array
 ENV_VAR = "AUVCTL_PLANT"
 
 
-def _compile():
+def _compile() -> Callable[..., None]:
     """numba-compile the kernel (cached on disk when a cache folder is writable)."""
     return compile_kernels((dynamics.rk4_interval,))[0]
 
@@ -36,22 +38,26 @@ def _compile():
 _kernel = LazyKernel("the compiled plant", ENV_VAR, _compile, "the numpy plant")
 
 
-def interval_kernel():
+def interval_kernel() -> Callable[..., None] | None:
     """The compiled interval function, or None when numba is missing, failed, or the numpy
     path is asked for (``AUVCTL_PLANT=numpy``)."""
     return _kernel.get()
 
 
-def advance(kernel, vehicle_data: dynamics.VehicleData, x: Array, tau: Array, h: float, tw: Array,
-            current_ned: Array | None, restoring: bool, damping: bool) -> Array:
+def advance(kernel: Callable[..., None] | None, vehicle_data: dynamics.VehicleData, x: Array,
+            tau: Array, h: float, tw: Array, current_ned: Array | None, restoring: bool,
+            damping: bool) -> Array:
     """One control interval, through the compiled kernel or (``kernel`` None) in CPython.
 
     Parameters
     ----------
-    kernel : the compiled function of `interval_kernel`, or None
+    kernel : callable or None
+        The compiled `auvctl.dynamics.rk4_interval` of `interval_kernel`; None: run it in
+        CPython.
     vehicle_data : VehicleData
         The vehicle's numbers (``Vehicle.data``).
     x : (12,) array
+        State ``x(k) = [eta; nu]`` (m, rad, m/s, rad/s).
     tau : (6,) array
         Held input, N and N m.
     h : float
@@ -59,7 +65,9 @@ def advance(kernel, vehicle_data: dynamics.VehicleData, x: Array, tau: Array, h:
     tw : (substeps, 6) array
         Wave force on each sub-step (`WaveModel.forces`).
     current_ned : (3,) array or None
+        Earth-frame current, m/s (None: no current).
     restoring, damping : bool
+        Switch ``g(eta)`` and ``D(nu)``.
 
     Returns
     -------
