@@ -18,6 +18,8 @@ start, never an error.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from auvctl import dynamics
@@ -28,7 +30,7 @@ from auvctl.kinematics import Array
 ENV_VAR = "AUVCTL_PLANT"
 
 
-def _compile():
+def _compile() -> Callable[..., None]:
     """numba-compile the kernel (cached on disk when a cache folder is writable)."""
     return compile_kernels((dynamics.rk4_interval,))[0]
 
@@ -36,22 +38,26 @@ def _compile():
 _kernel = LazyKernel("the compiled plant", ENV_VAR, _compile, "the numpy plant")
 
 
-def interval_kernel():
+def interval_kernel() -> Callable[..., None] | None:
     """The compiled interval function, or None when numba is missing, failed, or the numpy
     path is asked for (``AUVCTL_PLANT=numpy``)."""
     return _kernel.get()
 
 
-def advance(kernel, km: dynamics.VehicleData, x: Array, tau: Array, h: float, tw: Array,
-            current_ned: Array | None, restoring: bool, damping: bool) -> Array:
+def advance(kernel: Callable[..., None] | None, vehicle_data: dynamics.VehicleData, x: Array,
+            tau: Array, h: float, tw: Array, current_ned: Array | None, restoring: bool,
+            damping: bool) -> Array:
     """One control interval, through the compiled kernel or (``kernel`` None) in CPython.
 
     Parameters
     ----------
-    kernel : the compiled function of `interval_kernel`, or None
-    km : VehicleData
+    kernel : callable or None
+        The compiled `auvctl.dynamics.rk4_interval` of `interval_kernel`; None: run it in
+        CPython.
+    vehicle_data : VehicleData
         The vehicle's numbers (``Vehicle.data``).
     x : (12,) array
+        State ``x(k) = [eta; nu]`` (m, rad, m/s, rad/s).
     tau : (6,) array
         Held input, N and N m.
     h : float
@@ -59,7 +65,9 @@ def advance(kernel, km: dynamics.VehicleData, x: Array, tau: Array, h: float, tw
     tw : (substeps, 6) array
         Wave force on each sub-step (`WaveModel.forces`).
     current_ned : (3,) array or None
+        Earth-frame current, m/s (None: no current).
     restoring, damping : bool
+        Switch ``g(eta)`` and ``D(nu)``.
 
     Returns
     -------
@@ -72,12 +80,12 @@ def advance(kernel, km: dynamics.VehicleData, x: Array, tau: Array, h: float, tw
         scratch = [[0.0] * 12 for _ in range(6)]
         dynamics.rk4_interval(np.asarray(x, dtype=float).tolist(),
                               np.asarray(tau, dtype=float).tolist(), h, tw.shape[0],
-                              tw.tolist(), *km.python, vc, use_current, restoring, damping,
-                              scratch, [[0.0] * 6 for _ in range(3)])
+                              tw.tolist(), *vehicle_data.python, vc, use_current, restoring,
+                              damping, scratch, [[0.0] * 6 for _ in range(3)])
         return np.array(scratch[0])
     vc = current_ned if use_current else _ZERO3
     scratch = np.empty((6, 12))
-    kernel(x, tau, h, tw.shape[0], tw, *km.arrays, vc, use_current, restoring, damping,
+    kernel(x, tau, h, tw.shape[0], tw, *vehicle_data.arrays, vc, use_current, restoring, damping,
            scratch, np.empty((3, 6)))
     return scratch[0].copy()
 
