@@ -41,7 +41,7 @@ from auvctl.controller.settings import (
     SolverSettings,
     WorkspaceSettings,
 )
-from auvctl.controller.solvers import DIRECT_CONTROLLERS
+from auvctl.controller.solvers import keeps_default_solver
 from auvctl.environment import DisturbanceSettings
 from auvctl.errors import InputError, Problem
 from auvctl.estimator.settings import EstimatorSettings
@@ -132,8 +132,8 @@ class Scenario(StrictModel):
     def _direct_interface_is_the_proposed_controllers(self) -> Scenario:
         # the direct interface hands the proposed controller's condensed QPs to DAQP; the
         # baseline has only its sparse CVXPY problem (the fast preset leaves it on Clarabel)
-        if (self.controller.type not in DIRECT_CONTROLLERS
-                and self.solver.interface == "direct" and self.solver.preset is None):
+        if (self.solver.preset is None
+                and keeps_default_solver(self.controller.type, self.solver.interface)):
             raise KeyedValueError("solver.interface", 'interface = "direct" solves the '
                                   "proposed controller's condensed QPs; the baseline's QP "
                                   'goes through CVXPY (interface = "cvxpy")')

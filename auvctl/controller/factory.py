@@ -6,7 +6,7 @@ import numpy as np
 
 from auvctl.controller.base import ConstraintSet, Controller
 from auvctl.controller.settings import weight_matrix, workspace_bounds
-from auvctl.controller.solvers import solves_directly
+from auvctl.controller.solvers import keeps_default_solver, solves_directly
 from auvctl.controller.velocity_mpc import (
     KERNELS_AFTER,
     MPCWeights,
@@ -53,13 +53,13 @@ def build_controller(s: Scenario, vehicle: Vehicle, reference: Reference) -> Con
         # the baseline has one formulation, its positional QP through CVXPY; the fast preset
         # (DAQP on the proposed controller's condensed QPs) does not apply to it, so it
         # stays on the default solver (DAQP through CVXPY took 70x Clarabel's step time)
-        if s.solver.preset is not None:
+        if keeps_default_solver(c.type, s.solver.interface):
             solve = CvxpySolve()
         else:
             solve = CvxpySolve(s.solver.name, s.solver.options)
         return BaselineMPC(vehicle, reference, s.simulation.Ts, c.N, c.Nu, weights(s),
                            constraint_set(s), solve)
-    if s.solver.interface == "direct":
+    if solves_directly(c.type, s.solver.interface):
         from auvctl.controller.direct import DirectDAQP  # no CVXPY on this path
 
         solve = DirectDAQP(s.solver.options)
@@ -74,7 +74,7 @@ def build_controller(s: Scenario, vehicle: Vehicle, reference: Reference) -> Con
         preview=c.preview,
         scheduling=c.scheduling,
         scheduling_iterations=c.scheduling_iterations,
-        kernels=s.solver.interface == "direct",
+        kernels=solves_directly(c.type, s.solver.interface),
         kernels_after=kernels_from(s.simulation.steps, KERNELS_AFTER),
         hold_model=None if c.hold_mass.is_model else c.hold_mass.build_vehicle(vehicle),
     )
@@ -92,12 +92,11 @@ def check_solver(s: Scenario, source: str) -> None:
     InputError
         Naming the ``solver`` key at fault.
     """
-    if s.solver.interface == "direct":
-        if solves_directly(s.controller.type, s.solver.interface):
-            from auvctl.controller.direct import check_daqp
+    if solves_directly(s.controller.type, s.solver.interface):
+        from auvctl.controller.direct import check_daqp
 
-            check_daqp(s, source)
-        return  # the baseline stays on the default solver under the preset
-    from auvctl.controller.solve import check_cvxpy_solver
+        check_daqp(s, source)
+    elif not keeps_default_solver(s.controller.type, s.solver.interface):
+        from auvctl.controller.solve import check_cvxpy_solver
 
-    check_cvxpy_solver(s, source)
+        check_cvxpy_solver(s, source)

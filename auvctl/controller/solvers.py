@@ -78,3 +78,10 @@ def solves_directly(controller: str, interface: str) -> bool:
     ``interface = "direct"`` on a controller that has that interface (the baseline under
     a preset keeps the default solver through CVXPY)."""
     return interface == "direct" and controller in DIRECT_CONTROLLERS
+
+
+def keeps_default_solver(controller: str, interface: str) -> bool:
+    """Whether a run of controller type ``controller`` asks for ``interface = "direct"``
+    but has no direct interface: the baseline under a preset, which stays on the default
+    solver through CVXPY (without a preset the scenario refuses it)."""
+    return interface == "direct" and controller not in DIRECT_CONTROLLERS
