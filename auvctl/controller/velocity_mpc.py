@@ -35,10 +35,13 @@ from auvctl.controller.base import (
 )
 from auvctl.controller.condensed import CondensedFormulation
 from auvctl.controller.formulation import (
+    MPCQP,
     QP,
     Formulation,
+    GovernorQP,
     QPSolver,
     QPSpec,
+    RecoveryQP,
     StepData,
     solve_args,
 )
@@ -49,6 +52,7 @@ from auvctl.controller.lpv import (
     lpv_model,
     predicted_schedule,
 )
+from auvctl.controller.solvers import FORMULATIONS
 from auvctl.kinematics import Array
 from auvctl.reference import Reference
 from auvctl.vehicle import Vehicle
@@ -277,7 +281,7 @@ class VelocityMPCOptions:
             raise ValueError("a hold_model needs frozen scheduling")
         if self.scheduling not in ("frozen", "predicted"):
             raise ValueError(f"unknown scheduling {self.scheduling!r}")
-        if self.formulation not in ("sparse", "condensed"):
+        if self.formulation not in FORMULATIONS:
             raise ValueError(f"unknown formulation {self.formulation!r}")
 
 
@@ -387,18 +391,10 @@ class VelocityFormMPC:
         self.solve: QPSolver = solve
         self._init_input_model(Ts, options.hold_model)
         self.gov_limits = limits.tightened(options.governor_margin)
-        self._boxed = limits.boxed
-        self.preview, self.scheduling = bool(options.preview), options.scheduling
-        self.scheduling_iterations = int(options.scheduling_iterations)
-        self.skip_governor = options.skip_governor
-        self.formulation = options.formulation
         self.qps = build_formulation(options.formulation, QPSpec(
-            N, Nu, self._Bnu, limits, self.gov_limits, weights, preview=self.preview,
-            scheduled=self.scheduling == "predicted",
+            N, Nu, self._Bnu, limits, self.gov_limits, weights, preview=bool(options.preview),
+            scheduled=options.scheduling == "predicted",
             variable_b=options.hold_model is not None))
-        # (20) when the box is out of reach (None without a box; compiled on first use)
-        self.governor, self.mpc, self.recovery = (self.qps.governor, self.qps.mpc,
-                                                  self.qps.recovery)
         self._init_kernels(options)
         self.memory = PlanMemory(Nu)
         self.r_prev: Array | None = None
@@ -407,6 +403,22 @@ class VelocityFormMPC:
         self._schedule_plan: Array | None = None
         #: the stage matrices of the last step (None: frozen), for diagnostics and tests
         self.schedule: StageSchedule | None = None
+
+    @property
+    def governor(self) -> GovernorQP:
+        """The governor's QP, the reachable-reference problem (20)."""
+        return self.qps.governor
+
+    @property
+    def mpc(self) -> MPCQP:
+        """The velocity-form MPC's QP (22)."""
+        return self.qps.mpc
+
+    @property
+    def recovery(self) -> RecoveryQP | None:
+        """(20) when the workspace box is out of reach (None without a box; compiled on
+        first use)."""
+        return self.qps.recovery
 
     def _init_input_model(self, Ts: float, hold_model: Vehicle | None) -> None:
         """``B``'s block ``Ts M^-1`` of the vehicle, and of the hold model on the steps
@@ -465,7 +477,7 @@ class VelocityFormMPC:
         stage_refs : (N-1, 6) array or None
             With preview, ``y^d(k+j)`` clipped into the workspace, ``j = 1..N-1``.
         """
-        if not self.preview:
+        if not self.options.preview:
             return self.reference.at_step(k), None
         refs = np.array([self.reference.at_step(k + j) for j in range(1, self.N + 1)])
         return refs[-1], self.clip_to_workspace(refs[:-1])
@@ -473,7 +485,7 @@ class VelocityFormMPC:
     def stage_schedule(self, model, x: Array, x_prev: Array) -> StageSchedule | None:
         """The ``"predicted"`` schedule along the previous plan shifted by one step, or
         None (frozen: the paper's scheduling, step 0, after a step without a plan)."""
-        if self.scheduling != "predicted" or self._schedule_plan is None:
+        if self.options.scheduling != "predicted" or self._schedule_plan is None:
             return None
         plan = self._schedule_plan
         shifted = np.vstack((plan[1:], np.zeros((1, 6))))
@@ -485,7 +497,7 @@ class VelocityFormMPC:
         with its position clipped to the box. When it is reachable it is the answer of (20).
         """
         lim = self.limits
-        if not self._boxed or ((y_d[:3] >= lim.box_lo) & (y_d[:3] <= lim.box_hi)).all():
+        if not lim.boxed or ((y_d[:3] >= lim.box_lo) & (y_d[:3] <= lim.box_hi)).all():
             return y_d
         P = self.weights.P
         if not np.array_equal(P, np.diag(np.diag(P))):
@@ -604,7 +616,7 @@ class VelocityFormMPC:
             "stage_refs": stage_refs, "schedule": schedule}
         gov_kw = {} if schedule is None else {"schedule": schedule}
         trial = SolveRecord(status=SolveStatus.SKIPPED)
-        target = self.unconstrained_reference(y_d) if self.skip_governor else None
+        target = self.unconstrained_reference(y_d) if self.options.skip_governor else None
         if target is not None and self._last_reachable:
             rec, why = self._skip_trial(data, target, use_Q2, mpc_kw, schedule)
             if not why:
@@ -626,9 +638,9 @@ class VelocityFormMPC:
         """(20) and (22) at step ``k``: once, or with ``"predicted"`` scheduling once per
         pass, each pass re-scheduled along the last one's plan (none after a pass whose
         plan failed its checks)."""
-        y_goal, stage_refs = self.horizon_references(k) if self.preview else (y_d, None)
+        y_goal, stage_refs = self.horizon_references(k) if self.options.preview else (y_d, None)
         schedule = self.stage_schedule(data.model, data.x, data.x_prev)
-        passes = self.scheduling_iterations if schedule is not None else 1
+        passes = int(self.options.scheduling_iterations) if schedule is not None else 1
         pair = self._solve_pair(data, y_goal, use_Q2, stage_refs, schedule)
         for _ in range(passes - 1):
             if not pair.mpc_ok:
