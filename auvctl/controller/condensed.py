@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -692,7 +692,6 @@ class CondensedFormulation:
     governor: CondensedGovernor
     mpc: CondensedMPC
     recovery: CondensedWorkspaceRecovery | None
-    has_kernels: ClassVar[bool] = True
 
     @classmethod
     def build(cls, spec: QPSpec) -> CondensedFormulation:
@@ -706,7 +705,9 @@ class CondensedFormulation:
             recovery=(CondensedWorkspaceRecovery(N, Nu, Bnu, spec.gov_limits, w.P)
                       if spec.limits.boxed else None))
 
-    def use_kernels(self, kernels: ControllerKernels) -> None:
-        """The shared frozen-model prediction and both QPs' data through the kernels."""
+    def use_kernels(self, kernels: ControllerKernels) -> bool:
+        """The shared frozen-model prediction and both QPs' data through the kernels
+        (True: taken)."""
         self.mpc.pred.kernel = kernels.predict
         self.mpc.kernel, self.governor.kernel = kernels.mpc_data, kernels.gov_data
+        return True

@@ -145,11 +145,11 @@ class Formulation(Protocol):
     mpc: MPCQP
     #: None without a workspace box
     recovery: RecoveryQP | None
-    #: whether `use_kernels` applies: numpy arithmetic of these QPs has compiled twins
-    has_kernels: bool
 
-    def use_kernels(self, kernels: ControllerKernels) -> None:
-        """Compute the governor's and the MPC's data with the compiled kernels."""
+    def use_kernels(self, kernels: ControllerKernels) -> bool:
+        """Compute the governor's and the MPC's data with the compiled kernels; False
+        when these QPs have no numpy arithmetic with compiled twins (then nothing
+        changes and the controller stays on numpy)."""
         ...
 
 

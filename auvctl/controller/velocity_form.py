@@ -16,7 +16,7 @@ keeps every constraint row short (stage-wise sparse) for the solver.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING
 
 import cvxpy as cp
 import numpy as np
@@ -523,8 +523,6 @@ class SparseFormulation:
     governor: ReachableReferenceProblem
     mpc: VelocityMPCProblem
     recovery: WorkspaceRecoveryProblem | None
-    #: CVXPY builds their data: no numpy arithmetic with compiled twins
-    has_kernels: ClassVar[bool] = False
 
     @classmethod
     def build(cls, spec: QPSpec) -> SparseFormulation:
@@ -540,6 +538,7 @@ class SparseFormulation:
                                                 w.P, variable_b=spec.variable_b)
         return cls(governor, mpc, recovery)
 
-    def use_kernels(self, kernels: ControllerKernels) -> None:
-        """Refused: the compiled kernels are the condensed QPs' (`has_kernels`)."""
-        raise TypeError("the sparse formulation has no compiled kernels")
+    def use_kernels(self, kernels: ControllerKernels) -> bool:
+        """Declined (False): CVXPY builds these problems' data, no numpy arithmetic with
+        compiled twins (the kernels are the condensed QPs')."""
+        return False

@@ -441,7 +441,7 @@ class VelocityFormMPC:
         """The compiled kernels, pending until step ``kernels_after`` (loaded now when 0)."""
         #: the compiled kernels (None: the numpy prediction, `lpv_model`, `check_plan`)
         self.kernels: ControllerKernels | None = None
-        self._kernels_pending = options.kernels and self.qps.has_kernels
+        self._kernels_pending = options.kernels
         self.kernels_after = int(options.kernels_after)
         self._steps = 0
         if self._kernels_pending and self.kernels_after <= 0:
@@ -456,9 +456,8 @@ class VelocityFormMPC:
 
         self._kernels_pending = False
         ks = compiled()
-        if ks is not None:
+        if ks is not None and self.qps.use_kernels(ks):
             self.kernels = ks
-            self.qps.use_kernels(ks)
             self.solve.use_kernels(ks)
 
     def clip_to_workspace(self, y: Array) -> Array:
