@@ -24,6 +24,14 @@ def test_the_core_does_not_import_the_solver_stack():
     assert not loaded & {"cvxpy", "clarabel", "osqp", "daqp", "piqp", "scs"}
 
 
+def test_the_bench_report_loads_without_the_solver_stack():
+    # the report and its tables read a bench.json; CVXPY loads when solvers are resolved
+    loaded = _loaded_after("import auvctl.bench.report\nimport auvctl.bench.tables\n"
+                           "import auvctl.bench")
+    assert "auvctl" in loaded
+    assert not loaded & {"cvxpy", "clarabel", "osqp", "daqp", "piqp", "scs"}
+
+
 def test_the_controllers_load_on_first_use():
     # the names resolve lazily; the controllers' modules are numpy, and CVXPY loads with
     # the first CVXPY solver (the default controller's), not before

@@ -27,33 +27,16 @@ parts; ``simulate`` in a subprocess), `machine`, `report` (the typed report and 
 file), `tables` (its rendering on a terminal) and `run` (`run_bench`).
 """
 
-from auvctl.bench.plant import plant_timing
-from auvctl.bench.replay import (
-    Progress,
-    ReplayData,
-    ReplayRun,
-    load_replay,
-    replay_cache_path,
-    replay_controller,
-    replay_variant,
-)
-from auvctl.bench.report import AGREEMENT_TOLERANCE, REPORT_VERSION, BenchReport, write_report
-from auvctl.bench.run import DEFAULT_SCENARIO, load_bench_scenario, run_bench
-from auvctl.bench.stats import (
-    PHASES,
-    agreement,
-    median_over_repeats,
-    run_statistics,
-    step_statistics,
-)
-from auvctl.bench.variants import Variant, bench_variants, resolve_solvers, variant_scenario
-from auvctl.bench.whole import run_shares, simulate_subprocess
+from auvctl.bench.replay import ReplayRun, load_replay, replay_controller, replay_variant
+from auvctl.bench.report import AGREEMENT_TOLERANCE, BenchReport, write_report
+from auvctl.bench.run import load_bench_scenario, run_bench
+from auvctl.bench.stats import agreement, median_over_repeats, step_statistics
+from auvctl.bench.variants import Variant, resolve_solvers
+from auvctl.bench.whole import run_shares
 
 __all__ = [
-    "AGREEMENT_TOLERANCE", "DEFAULT_SCENARIO", "PHASES", "REPORT_VERSION", "BenchReport",
-    "Progress", "ReplayData", "ReplayRun", "Variant", "agreement", "bench_variants",
-    "load_bench_scenario", "load_replay", "median_over_repeats", "plant_timing",
-    "replay_cache_path", "replay_controller", "replay_variant", "resolve_solvers",
-    "run_bench", "run_shares", "run_statistics", "simulate_subprocess", "step_statistics",
-    "variant_scenario", "write_report",
+    "AGREEMENT_TOLERANCE", "BenchReport", "ReplayRun", "Variant", "agreement",
+    "load_bench_scenario", "load_replay", "median_over_repeats", "replay_controller",
+    "replay_variant", "resolve_solvers", "run_bench", "run_shares", "step_statistics",
+    "write_report",
 ]

@@ -3,7 +3,8 @@ combinations exist.
 
 Which solver settings go together is the controllers' table of solver rules
 (`auvctl.controller.solvers`), read here by `Variant.is_valid` and `bench_variants`; which
-solvers are installed comes from `auvctl.controller.solve`.
+solvers are installed comes from `auvctl.controller.solve` (loaded by `resolve_solvers`
+only, with CVXPY).
 """
 
 from __future__ import annotations
@@ -11,7 +12,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from auvctl.controller.solve import UNKNOWN_SOLVER, qp_solvers, why_not_qp_solver
 from auvctl.controller.solvers import (
     DEFAULT_FORMULATION,
     DEFAULT_INTERFACE,
@@ -82,6 +82,10 @@ def resolve_solvers(names: Sequence[str]) -> tuple[list[str], list[Skipped]]:
     InputError
         A name CVXPY does not know at all (most likely a typo), or no name given.
     """
+    # CVXPY loads here, with the first question about solvers: the report and its
+    # tables, which import this module, stay without it
+    from auvctl.controller.solve import UNKNOWN_SOLVER, qp_solvers, why_not_qp_solver
+
     wanted = list(dict.fromkeys(n.strip().upper() for n in names if n.strip()))
     if not wanted:
         raise InputError("--solvers", [Problem("", "no solver given")])
