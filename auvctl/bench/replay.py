@@ -57,6 +57,7 @@ class ReplayData:
 
     @property
     def n(self) -> int:
+        """The number of rows (logged steps) in the sequence."""
         return len(self.x)
 
     def inputs(self, k: int) -> tuple[Array, Array, Array]:

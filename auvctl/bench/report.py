@@ -247,9 +247,19 @@ class SimulateRun(Figures):
 
     @property
     def failed(self) -> bool:
+        """Whether the run failed: a non-zero (or unknown) exit code, or no readable log."""
         return self.exit_code != 0 or self.log is None
 
     def to_dict(self) -> dict[str, Any]:
+        """The run as the report's JSON holds it (NaN as None).
+
+        Returns
+        -------
+        dict
+            ``exit_code`` and ``error`` only when the child could not be started; else
+            also ``command``, ``wall_s`` (s) and ``peak_rss_mb`` (MB), and the log's
+            figures (`LogFigures`) at the same level when it wrote a readable one.
+        """
         if self.command is None:
             return _json_ready({"exit_code": self.exit_code, "error": self.error})
         out = {"command": self.command, "exit_code": self.exit_code, "wall_s": self.wall_s,
@@ -327,6 +337,15 @@ class BenchReport(Figures):
     report_version: int = REPORT_VERSION
 
     def to_dict(self) -> dict[str, Any]:
+        """The report as nested dicts and lists of plain numbers (NaN as None), in the
+        order of the JSON file (`write_report`).
+
+        Returns
+        -------
+        dict
+            ``report_version`` first, then the scenario, the replay, the variants, the
+            skipped solvers, the parts not measured as None, and the machine.
+        """
         def part(obj: Figures | None) -> Any:
             return None if obj is None else obj.to_dict()
 

@@ -38,11 +38,15 @@ class Variant:
 
     @property
     def label(self) -> str:
+        """The name shown in the tables and the report: ``SOLVER/formulation``, with
+        ``/interface`` appended when it is not CVXPY (e.g. ``DAQP/condensed/direct``)."""
         tail = "" if self.interface == "cvxpy" else f"/{self.interface}"
         return f"{self.solver}/{self.formulation}{tail}"
 
     @property
     def is_reference(self) -> bool:
+        """Whether this is the path every other variant is compared with (Clarabel,
+        sparse, through CVXPY)."""
         return (self.solver, self.formulation, self.interface) == (
             REFERENCE_SOLVER, REFERENCE_FORMULATION, DEFAULT_INTERFACE)
 
