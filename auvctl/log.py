@@ -540,3 +540,25 @@ def scenario_from_log(path: str | Path, overrides: Sequence[str] = ()) -> Loaded
     loaded = scenario_from_dict(parse_toml(text, source), source, overrides)
     loaded.source = str(path)
     return loaded
+
+
+def load_scenario_or_log(scenario: str | Path | None, overrides: Sequence[str] = (),
+                         from_log: str | Path | None = None) -> LoadedScenario:
+    """The `LoadedScenario` of a scenario file or shipped name, or the one stored in the
+    log ``from_log`` when given (`scenario_from_log`; ``scenario`` is then not read);
+    ``overrides`` (``KEY=VALUE``) apply on top.
+
+    Raises
+    ------
+    InputError
+        The scenario or log cannot be read, or does not validate.
+    ValueError
+        Neither a scenario nor a log is given.
+    """
+    if from_log is not None:
+        return scenario_from_log(from_log, overrides)
+    if scenario is None:
+        raise ValueError("give a scenario or a log to read one from")
+    from auvctl.scenario import load_scenario
+
+    return load_scenario(scenario, overrides)

@@ -23,19 +23,17 @@ from auvctl.bench.stats import PHASES, agreement, median_over_repeats, run_stati
 from auvctl.bench.variants import Variant, bench_variants, resolve_solvers
 from auvctl.bench.whole import run_shares, simulate_subprocess
 from auvctl.errors import InputError, Problem
-from auvctl.scenario import LoadedScenario, load_scenario
+from auvctl.log import load_scenario_or_log
+from auvctl.scenario import LoadedScenario
 
 DEFAULT_SCENARIO = "case1_spiral"
 
 
 def load_bench_scenario(scenario: str | None, overrides: Sequence[str] = (),
                         from_log: str | Path | None = None) -> LoadedScenario:
-    """The scenario to bench: by name or path, or the one stored in ``from_log``."""
-    if from_log is not None:
-        from auvctl.log import scenario_from_log
-
-        return scenario_from_log(from_log, overrides)
-    return load_scenario(scenario or DEFAULT_SCENARIO, overrides)
+    """The scenario to bench: by name or path (default `DEFAULT_SCENARIO`), or the one
+    stored in ``from_log``."""
+    return load_scenario_or_log(scenario or DEFAULT_SCENARIO, overrides, from_log)
 
 
 def _retitled(progress: Progress | None, title: str) -> Progress | None:

@@ -1,6 +1,6 @@
 """What the commands of ``auvctl`` share: the consoles, the exit codes, user errors and
-warnings, loading a scenario, the output path and its writability, the progress of a run,
-its summary table, and the process exit.
+warnings, the output path and its writability, the progress of a run, its summary table,
+and the process exit (loading a scenario or a log's is `auvctl.log.load_scenario_or_log`).
 
 Exit codes: 0 success; 1 a run stopped early (diverged) or a sweep or montecarlo run
 failed; 2 a user error (bad scenario, missing or bad file, bad option), reported as one
@@ -228,19 +228,6 @@ def link_latest(path: Path) -> None:
         os.replace(tmp, latest)
     except OSError:  # no symlinks here (some file systems): keep the logs, skip the link
         tmp.unlink(missing_ok=True)
-
-
-def load_scenario_or_log(scenario: str | None, overrides: list[str],
-                         from_log: Path | None) -> Any:
-    """The `LoadedScenario` of a scenario file or shipped name, or the one stored in the
-    log ``from_log`` when given; ``overrides`` (``KEY=VALUE``) apply on top."""
-    from auvctl.scenario import load_scenario
-
-    if from_log is not None:
-        from auvctl.log import scenario_from_log
-
-        return scenario_from_log(from_log, overrides)
-    return load_scenario(str(scenario), overrides)
 
 
 def warn_solver_faults(result: Any) -> None:

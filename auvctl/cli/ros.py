@@ -17,7 +17,6 @@ from auvctl.cli.common import (
     end_run,
     err,
     fail,
-    load_scenario_or_log,
     paragraphs,
     run_progress,
     user_errors,
@@ -53,8 +52,10 @@ def _ros_args(ctx: typer.Context) -> list[str]:
 def _loader(scenario: str, overrides: list[str]) -> Any:
     """``loaded_for(Ts)``: the scenario with the ROS parameter ``Ts`` applied, if given."""
     def loaded_for(Ts: float | None) -> Any:
+        from auvctl.scenario import load_scenario
+
         extra = [] if Ts is None else [f"simulation.Ts={Ts!r}"]
-        loaded = load_scenario_or_log(scenario, overrides + extra, None)
+        loaded = load_scenario(scenario, overrides + extra)
         for w in loaded.warnings:
             warn(f"{loaded.source}: {w}")
         return loaded

@@ -15,7 +15,6 @@ from auvctl.cli.common import (
     end_run,
     err,
     link_latest,
-    load_scenario_or_log,
     output_path,
     paragraphs,
     run_progress,
@@ -104,6 +103,7 @@ def _load_checked(scenario: str | None, overrides: list[str], from_log: Path | N
     """The scenario (or the log's), its solver checked before the run rather than on every
     step, and its warnings said."""
     from auvctl.controller.factory import check_solver
+    from auvctl.log import load_scenario_or_log
 
     loaded = load_scenario_or_log(scenario, overrides, from_log)
     check_solver(loaded.scenario, loaded.origin)
