@@ -1,13 +1,42 @@
-"""Writing output files atomically: a reader never sees a half-written file, and a failed or
-interrupted write leaves an existing file of that name as it was."""
+"""Output files: written atomically (a reader never sees a half-written file, and a failed or
+interrupted write leaves an existing file of that name as it was), and named from text that
+may hold characters a file name should not (`safe_name`)."""
 
 from __future__ import annotations
 
 import contextlib
 import os
+import re
 import tempfile
 from collections.abc import Iterator
+from hashlib import sha1
 from pathlib import Path
+
+
+def safe_name(text: str, *, keep: str = "._+-", tagged: bool = True) -> str:
+    """``text`` usable in a file name: every character but the ASCII letters, the digits
+    and those of ``keep`` becomes ``_``.
+
+    Parameters
+    ----------
+    text : str
+        A value, a key or a scenario name.
+    keep : str
+        The other characters kept as they are.
+    tagged : bool
+        Append ``-`` and a short hash of ``text`` when a character was replaced, so that
+        two texts that sanitise alike stay apart (``[1,2]`` gives ``_1_2_-<hash>``).
+
+    Returns
+    -------
+    str
+        The name part; the same text always gives the same name (the study folders and
+        the bench's replay cache are found again by it).
+    """
+    safe = re.sub(f"[^A-Za-z0-9{re.escape(keep)}]", "_", text)
+    if tagged and safe != text:
+        safe += "-" + sha1(text.encode()).hexdigest()[:6]
+    return safe
 
 
 @contextlib.contextmanager

@@ -36,6 +36,7 @@ import numpy as np
 
 from auvctl.controller.factory import check_solver
 from auvctl.errors import InputError, Problem
+from auvctl.files import safe_name
 from auvctl.scenario import LoadedScenario, Scenario, load_scenario, parse_override
 from auvctl.study import (
     FAILED,
@@ -52,7 +53,6 @@ from auvctl.study import (
     metric_panels,
     nice_float,
     run_study,
-    safe_name,
     save_png,
     scenario_value,
     value_text,

@@ -26,13 +26,11 @@ import dataclasses
 import math
 import multiprocessing
 import os
-import re
 import signal
 import warnings
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
-from hashlib import sha1
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -208,15 +206,6 @@ def value_text(v: Any) -> str:
     if isinstance(v, np.generic):
         v = v.item()
     return tomli_w.dumps({"v": v}).split("=", 1)[1].strip()
-
-
-def safe_name(text: str) -> str:
-    """``text`` usable in a file name: other characters become ``_``, plus a short hash of
-    ``text`` when any did (two values that sanitise alike stay apart)."""
-    safe = re.sub(r"[^A-Za-z0-9._+-]", "_", text)
-    if safe != text:
-        safe += "-" + sha1(text.encode()).hexdigest()[:6]
-    return safe
 
 
 def worker_source(scenario: str) -> str:

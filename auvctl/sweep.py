@@ -8,7 +8,6 @@ metric against the parameter with the spread across seeds (`write_plot`).
 
 from __future__ import annotations
 
-import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,6 +17,7 @@ import numpy as np
 
 from auvctl.controller.factory import check_solver
 from auvctl.errors import InputError, Problem
+from auvctl.files import safe_name
 from auvctl.scenario import LoadedScenario, Scenario, load_scenario, parse_override
 from auvctl.study import (
     FAILED,
@@ -33,7 +33,6 @@ from auvctl.study import (
     metric_panels,
     nice_float,
     run_study,
-    safe_name,
     save_png,
     scenario_value,
     value_text,
@@ -421,7 +420,6 @@ def run_sweep(
 
     runs = run_study(planner, out, workers=workers, scheduler=scheduler, progress=progress)
     csv_path = write_csv(runs.rows, out / "summary.csv", CSV_FIELDS)
-    safe = re.sub(r"[^A-Za-z0-9._+-]", "_", param)
-    plot_path = write_plot(runs.rows, key, out / f"sweep_{safe}.png")
+    plot_path = write_plot(runs.rows, key, out / f"sweep_{safe_name(param, tagged=False)}.png")
     return SweepResult(param=key, rows=runs.rows, csv_path=csv_path, plot_path=plot_path,
                        failed=runs.failed, skipped=runs.skipped, warnings=runs.warnings)

@@ -4,7 +4,6 @@ controller through it, every ``controller.step`` timed."""
 from __future__ import annotations
 
 import math
-import re
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -17,6 +16,7 @@ from auvctl.bench.variants import Variant, variant_scenario
 from auvctl.controller.base import Controller, ControlStep, SolveRecord, SolveStatus
 from auvctl.controller.factory import build_controller
 from auvctl.errors import InputError, Problem
+from auvctl.files import safe_name
 from auvctl.kinematics import Array
 from auvctl.scenario import LoadedScenario
 
@@ -68,7 +68,7 @@ class ReplayData:
 
 def replay_cache_path(loaded: LoadedScenario, cache_dir: str | Path = "outputs") -> Path:
     """``<cache_dir>/bench-replay-<scenario name>.h5``."""
-    name = re.sub(r"[^A-Za-z0-9_.-]", "_", loaded.scenario.name) or "scenario"
+    name = safe_name(loaded.scenario.name, keep="._-", tagged=False) or "scenario"
     return Path(cache_dir) / f"bench-replay-{name}.h5"
 
 
