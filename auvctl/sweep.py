@@ -412,7 +412,7 @@ def run_sweep(
         the same sweep again resumes.
     """
     key = resolve_param(param)
-    out = Path(outdir) if outdir is not None else Path("outputs") / f"sweep-{param}"
+    out = Path(outdir) if outdir is not None else default_outdir(param)
 
     def planner(runs_dir: Path) -> tuple[list[RunTask], list[str]]:
         return plan_sweep(scenario, key, values=values, seeds=seeds, overrides=overrides,
@@ -423,3 +423,8 @@ def run_sweep(
     plot_path = write_plot(runs.rows, key, out / f"sweep_{safe_name(param, tagged=False)}.png")
     return SweepResult(param=key, rows=runs.rows, csv_path=csv_path, plot_path=plot_path,
                        failed=runs.failed, skipped=runs.skipped, warnings=runs.warnings)
+
+
+def default_outdir(param: str) -> Path:
+    """``outputs/sweep-<param>``, the parameter as given (``R`` or ``controller.R``)."""
+    return Path("outputs") / f"sweep-{param}"

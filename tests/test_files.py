@@ -12,6 +12,7 @@ from auvctl.bench.replay import replay_cache_path
 from auvctl.files import safe_name
 from auvctl.montecarlo import default_outdir as montecarlo_outdir
 from auvctl.sweep import _slug as sweep_log_stem
+from auvctl.sweep import default_outdir as sweep_outdir
 
 #: text, the study's run-name part (tagged), the sweep's plot part, the bench's cache part
 NAMES = [
@@ -45,3 +46,4 @@ def test_the_studies_name_their_runs_and_folders_as_before():
     assert sweep_log_stem("Q", "[1,2,3]", 4) == "Q=_1_2_3_-9ef50c_seed4"
     assert montecarlo_outdir("my scenarios/a b.toml").as_posix() == (
         "outputs/montecarlo-a_b-7dbde9")
+    assert sweep_outdir("controller.R").as_posix() == "outputs/sweep-controller.R"

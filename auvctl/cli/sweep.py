@@ -93,9 +93,9 @@ def sweep(
     if value_list is not None and not value_list:
         raise typer.BadParameter("no values given", param_hint="--values")
     with user_errors():
-        from auvctl.sweep import run_sweep
+        from auvctl.sweep import default_outdir, run_sweep
 
-        res = run_study("sweep", outdir or Path("outputs") / f"sweep-{param}",
+        res = run_study("sweep", outdir or default_outdir(param),
                          lambda on_run: run_sweep(
                              scenario=scenario, param=param, values=value_list, seeds=seeds,
                              workers=workers, scheduler=scheduler,
