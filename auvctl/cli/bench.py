@@ -9,7 +9,6 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeRemainingColumn
 
@@ -20,11 +19,11 @@ from auvctl.cli.common import (
     check_writable,
     err,
     fail,
-    out,
     paragraphs,
     report_warnings,
     split_list,
     user_errors,
+    wide_console,
 )
 
 
@@ -166,8 +165,7 @@ def bench(scenario: ScenarioArg = None, solvers: SolversOption = None,
             fail("bench interrupted; no report written", EXIT_INTERRUPTED)
         report_warnings(caught)
         path = write_report(report, output)
-    print_report(report, path, out if out.is_terminal else Console(
-        file=out.file, width=140, highlight=False))
+    print_report(report, path, wide_console(140))
     sim = report.simulate
     if sim is not None and sim.failed:
         fail(f"the simulate subprocess failed (exit code {sim.exit_code}): "

@@ -84,6 +84,18 @@ def warn(message: str) -> None:
     err.print(f"[yellow]warning: {escape(message)}[/]")
 
 
+def warn_scenario(loaded: Any) -> None:
+    """Each warning of a `LoadedScenario`, prefixed with its source."""
+    for w in loaded.warnings:
+        warn(f"{loaded.source}: {w}")
+
+
+def wide_console(width: int) -> Console:
+    """The console for a wide table: ``out`` on a terminal; piped, one of ``width``
+    columns (rich assumes 80 without a terminal, and piped output need not fit them)."""
+    return out if out.is_terminal else Console(file=out.file, width=width, highlight=False)
+
+
 def split_list(text: str) -> list[str]:
     """Split ``a,b,[c,d]`` at the commas outside brackets and quotes: ``a``, ``b``,
     ``[c,d]`` (so vector values can be given to ``--values``)."""

@@ -8,8 +8,6 @@ from typing import Annotated, Any
 
 import typer
 from rich import box
-from rich.console import Console
-from rich.markup import escape
 from rich.table import Table
 
 from auvctl.cli.common import (
@@ -19,9 +17,17 @@ from auvctl.cli.common import (
     paragraphs,
     user_errors,
     warn,
+    wide_console,
     with_fast,
 )
-from auvctl.cli.studies import SchedulerOption, WorkersOption, fail_on_failed_runs, fmt, run_study
+from auvctl.cli.studies import (
+    SchedulerOption,
+    WorkersOption,
+    fail_on_failed_runs,
+    fmt,
+    print_study_files,
+    run_study,
+)
 
 HELP = paragraphs(
     "Run a scenario for random draws of some of its keys, and compare variants.",
@@ -134,10 +140,5 @@ def _print_montecarlo(res: Any) -> None:
             cells += [fmt(s.median[metric]), f"[red]{worst}[/]" if over else worst]
         table.add_row(label(metric).strip(), unit(metric),
                       fmt(bound) if bound is not None else "", *cells)
-    wide = out if out.is_terminal else Console(file=out.file, width=160, highlight=False)
-    wide.print(table)
-    if res.skipped:
-        out.print(f"{res.skipped} run(s) reused from a previous study")
-    out.print(f"summary written to [bold]{escape(str(res.csv_path))}[/]", soft_wrap=True)
-    if res.plot_path is not None:
-        out.print(f"plot written to [bold]{escape(str(res.plot_path))}[/]", soft_wrap=True)
+    wide_console(160).print(table)
+    print_study_files(res, "study")

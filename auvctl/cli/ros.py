@@ -20,7 +20,7 @@ from auvctl.cli.common import (
     paragraphs,
     run_progress,
     user_errors,
-    warn,
+    warn_scenario,
 )
 
 ros_app = typer.Typer(
@@ -56,8 +56,7 @@ def _loader(scenario: str, overrides: list[str]) -> Any:
 
         extra = [] if Ts is None else [f"simulation.Ts={Ts!r}"]
         loaded = load_scenario(scenario, overrides + extra)
-        for w in loaded.warnings:
-            warn(f"{loaded.source}: {w}")
+        warn_scenario(loaded)
         return loaded
     return loaded_for
 

@@ -19,7 +19,7 @@ from auvctl.cli.common import (
     paragraphs,
     run_progress,
     user_errors,
-    warn,
+    warn_scenario,
     with_fast,
 )
 
@@ -107,6 +107,5 @@ def _load_checked(scenario: str | None, overrides: list[str], from_log: Path | N
 
     loaded = load_scenario_or_log(scenario, overrides, from_log)
     check_solver(loaded.scenario, loaded.origin)
-    for w in loaded.warnings:
-        warn(f"{loaded.source}: {w}")
+    warn_scenario(loaded)
     return loaded

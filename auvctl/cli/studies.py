@@ -1,5 +1,6 @@
 """What the study commands (``sweep``, ``montecarlo``) share: their parallelism options, the
-progress bar over runs, Ctrl-C, the list of failed runs and the format of a table cell."""
+progress bar over runs, Ctrl-C, the files written, the list of failed runs and the format
+of a table cell."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import typer
 from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-from auvctl.cli.common import EXIT_FAILED, EXIT_INTERRUPTED, err, fail
+from auvctl.cli.common import EXIT_FAILED, EXIT_INTERRUPTED, err, fail, out
 
 if TYPE_CHECKING:  # the study engine loads with the command, not with the CLI
     from auvctl.study import RunRow
@@ -48,6 +49,16 @@ def run_study(name: str, where: Path, run: Callable[[Any], Any]) -> Any:
     except KeyboardInterrupt:
         fail(f"{name} interrupted; finished runs are kept in {where}/runs, and the same "
              "command resumes it", EXIT_INTERRUPTED)
+
+
+def print_study_files(res: Any, previous: str) -> None:
+    """How many runs were reused from a ``previous`` one (a sweep, a study), and where the
+    summary and the plot of the study ``res`` were written."""
+    if res.skipped:
+        out.print(f"{res.skipped} run(s) reused from a previous {previous}")
+    out.print(f"summary written to [bold]{escape(str(res.csv_path))}[/]", soft_wrap=True)
+    if res.plot_path is not None:
+        out.print(f"plot written to [bold]{escape(str(res.plot_path))}[/]", soft_wrap=True)
 
 
 def fail_on_failed_runs(res: Any) -> None:

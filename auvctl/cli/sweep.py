@@ -7,21 +7,27 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich import box
-from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
 from auvctl.cli.common import (
     FastOption,
     SetOption,
-    out,
     paragraphs,
     split_list,
     user_errors,
     warn,
+    wide_console,
     with_fast,
 )
-from auvctl.cli.studies import SchedulerOption, WorkersOption, fail_on_failed_runs, fmt, run_study
+from auvctl.cli.studies import (
+    SchedulerOption,
+    WorkersOption,
+    fail_on_failed_runs,
+    fmt,
+    print_study_files,
+    run_study,
+)
 
 if TYPE_CHECKING:  # the sweep loads with the command, not with the CLI
     from auvctl.sweep import SweepResult
@@ -122,11 +128,5 @@ def _print_sweep(res: SweepResult) -> None:
         table.add_row(escape(str(row.value_text)), str(row.seed),
                       f"[{style.get(status, 'white')}]{status}[/]",
                       *(fmt(m.get(k)) for k, _ in SWEEP_COLUMNS))
-    # piped output need not fit the 80 columns rich assumes without a terminal
-    wide = out if out.is_terminal else Console(file=out.file, width=132, highlight=False)
-    wide.print(table)
-    if res.skipped:
-        out.print(f"{res.skipped} run(s) reused from a previous sweep")
-    out.print(f"summary written to [bold]{escape(str(res.csv_path))}[/]", soft_wrap=True)
-    if res.plot_path is not None:
-        out.print(f"plot written to [bold]{escape(str(res.plot_path))}[/]", soft_wrap=True)
+    wide_console(132).print(table)
+    print_study_files(res, "sweep")

@@ -15,7 +15,7 @@ from auvctl.cli.common import (
     out,
     paragraphs,
     user_errors,
-    warn,
+    warn_scenario,
     with_fast,
 )
 
@@ -49,8 +49,7 @@ def validate(
         from auvctl.run import scenario_substeps
 
         substeps = scenario_substeps(loaded)  # a [plant] may need more than configured
-    for w in loaded.warnings:
-        warn(f"{loaded.source}: {w}")
+    warn_scenario(loaded)
     s = loaded.scenario
     c, sim = s.controller, s.simulation
     ws = "none" if s.workspace is None else ", ".join(
