@@ -20,10 +20,7 @@ import typer
 from auvctl import __version__
 from auvctl.cli import bench, montecarlo, plot, simulate, sweep, validate
 from auvctl.cli.common import (
-    EXIT_FAILED,
     EXIT_INTERRUPTED,
-    EXIT_OK,
-    EXIT_USAGE,
     err,
     exit_now,
     one_blas_thread,
@@ -33,8 +30,7 @@ from auvctl.cli.common import (
 )
 from auvctl.cli.ros import ros_app
 
-__all__ = ["EXIT_FAILED", "EXIT_INTERRUPTED", "EXIT_OK", "EXIT_USAGE", "app", "main",
-           "one_blas_thread", "split_list"]
+__all__ = ["app", "main", "one_blas_thread", "split_list"]
 
 app = typer.Typer(
     name="auvctl",

@@ -36,8 +36,8 @@ from rich.table import Table
 
 from auvctl.errors import AuvctlError
 
-#: exit codes (also in the module docstring and docs/usage.md)
-EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+#: exit codes other than 0, success (also in the module docstring and docs/usage.md)
+EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 1, 2, 130
 
 
 def paragraphs(*texts: str) -> str:
