@@ -26,7 +26,7 @@ from auvctl.cli.studies import (
     fail_on_failed_runs,
     fmt,
     print_study_files,
-    run_study,
+    with_study_progress,
 )
 
 HELP = paragraphs(
@@ -91,12 +91,13 @@ def montecarlo(
     with user_errors():
         from auvctl.montecarlo import default_outdir, run_montecarlo
 
-        res = run_study("montecarlo", outdir or default_outdir(scenario),
-                         lambda on_run: run_montecarlo(
-                             scenario=scenario, vary=list(vary or []), draws=draws,
-                             seed=seed, seeds_vary=seeds_vary, compare=list(compare or []),
-                             overrides=with_fast(set_, fast), workers=workers,
-                             scheduler=scheduler, outdir=outdir, progress=on_run))
+        res = with_study_progress("montecarlo", outdir or default_outdir(scenario),
+                                  lambda on_run: run_montecarlo(
+                                      scenario=scenario, vary=list(vary or []), draws=draws,
+                                      seed=seed, seeds_vary=seeds_vary,
+                                      compare=list(compare or []),
+                                      overrides=with_fast(set_, fast), workers=workers,
+                                      scheduler=scheduler, outdir=outdir, progress=on_run))
     for w in res.warnings:
         warn(w)
     _print_montecarlo(res)

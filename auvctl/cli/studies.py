@@ -32,6 +32,8 @@ SchedulerOption = Annotated[
 
 
 def fmt(v: Any) -> str:
+    """A table cell: empty for a missing value, ``—`` for NaN, a float to 3 significant
+    digits, anything else as text."""
     if v is None or v == "":
         return ""
     if isinstance(v, float):
@@ -39,7 +41,7 @@ def fmt(v: Any) -> str:
     return str(v)
 
 
-def run_study(name: str, where: Path, run: Callable[[Any], Any]) -> Any:
+def with_study_progress(name: str, where: Path, run: Callable[[Any], Any]) -> Any:
     """``run(on_run)`` under the study's progress bar; Ctrl-C ends the command (exit 130)
     saying where the finished runs are kept and that the same command resumes it."""
     progress, on_run = study_progress(name)

@@ -26,7 +26,7 @@ from auvctl.cli.studies import (
     fail_on_failed_runs,
     fmt,
     print_study_files,
-    run_study,
+    with_study_progress,
 )
 
 if TYPE_CHECKING:  # the sweep loads with the command, not with the CLI
@@ -101,12 +101,12 @@ def sweep(
     with user_errors():
         from auvctl.sweep import default_outdir, run_sweep
 
-        res = run_study("sweep", outdir or default_outdir(param),
-                         lambda on_run: run_sweep(
-                             scenario=scenario, param=param, values=value_list, seeds=seeds,
-                             workers=workers, scheduler=scheduler,
-                             overrides=with_fast(set_, fast), outdir=outdir,
-                             progress=on_run))
+        res = with_study_progress("sweep", outdir or default_outdir(param),
+                                  lambda on_run: run_sweep(
+                                      scenario=scenario, param=param, values=value_list,
+                                      seeds=seeds, workers=workers, scheduler=scheduler,
+                                      overrides=with_fast(set_, fast), outdir=outdir,
+                                      progress=on_run))
     for w in res.warnings:
         warn(w)
     _print_sweep(res)
