@@ -255,7 +255,7 @@ def execute_task(task: RunTask) -> RunRow:
     try:
         loaded = load_scenario(task.scenario, task.overrides)
         if loaded.text != task.text:
-            return task.row(FAILED, "the scenario file changed since the sweep was planned")
+            return task.row(FAILED, "the scenario file changed since the study was planned")
         with warnings.catch_warnings():
             # solver accuracy warnings would flood the terminal; every step's solver
             # status is in the log
@@ -380,7 +380,7 @@ def _run_dask(tasks: list[RunTask], client: Any) -> Iterator[RunRow]:
     try:
         # pure=False: a rerun must run again, not fetch a result the cluster remembers
         futures = {client.submit(execute_task, t, pure=False,
-                                 key=f"auvctl-sweep-{Path(t.log).stem}-{os.urandom(4).hex()}"): t
+                                 key=f"auvctl-study-{Path(t.log).stem}-{os.urandom(4).hex()}"): t
                    for t in tasks}
         for fut in as_completed(list(futures)):
             try:
