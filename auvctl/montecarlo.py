@@ -308,7 +308,7 @@ def _load_variant(scenario: str, overrides: Sequence[str], variant: _Variant,
 
 
 @dataclass
-class _DrawPlan:
+class _PlanBuilder:
     """What `plan_draws` builds draw after draw: the tasks, and what went wrong."""
 
     scenario: str
@@ -358,6 +358,43 @@ class _DrawPlan:
         return not reason
 
 
+@dataclass(frozen=True)
+class MonteCarloPlan:
+    """A validated Monte Carlo study (`plan_draws`): its runs, and what follows from them.
+
+    Attributes
+    ----------
+    tasks : list of RunTask
+        In (raw draw index, variant) order: the physical draws, and every rejected draw
+        (`RunTask.rejected`) among them.
+    warnings : list of str
+        The scenarios' warnings, each once.
+    base : Scenario
+        The scenario with the overrides and no draw (its name, its acceptance bounds).
+    """
+
+    tasks: list[RunTask]
+    warnings: list[str]
+    base: Scenario
+
+    @property
+    def keys(self) -> list[str]:
+        """The drawn keys, in ``--vary`` order (`SEED_KEY` last with ``seeds_vary``)."""
+        return [k for k, _, _ in self.tasks[0].varied]
+
+    @property
+    def variants(self) -> list[str]:
+        """The variant labels, the scenario's own first."""
+        return list(dict.fromkeys(t.variant for t in self.tasks))
+
+    @property
+    def rejected(self) -> list[tuple[int, str]]:
+        """``(raw draw index, reason)`` of every draw that was no physical plant, in draw
+        order (the reason its last variant gives)."""
+        return list({t.draw: (t.draw, t.rejected) for t in self.tasks
+                     if t.rejected}.values())
+
+
 def plan_draws(
     scenario: str,
     vary: Sequence[str | tuple[str, float, float]],
@@ -368,7 +405,7 @@ def plan_draws(
     seeds_vary: bool = False,
     compare: Sequence[str] = (),
     overrides: Sequence[str] = (),
-) -> tuple[list[RunTask], list[str]]:
+) -> MonteCarloPlan:
     """Validate every run of a Monte Carlo study and describe it as a `RunTask`.
 
     Parameters
@@ -395,11 +432,8 @@ def plan_draws(
 
     Returns
     -------
-    tasks : list of RunTask
-        In (raw draw index, variant) order: ``draws`` physical draws, and every rejected
-        draw (`RunTask.rejected`) among them.
-    warnings : list of str
-        The scenarios' warnings, each once.
+    MonteCarloPlan
+        Its tasks: ``draws`` physical draws, and every rejected draw among them.
 
     Raises
     ------
@@ -416,7 +450,7 @@ def plan_draws(
     base = load_scenario(scenario, overrides)
     varies = _varies(base, vary, seeds_vary)
     variants = _variants(scenario, base, compare, overrides)
-    plan = _DrawPlan(scenario=scenario, source=worker_source(scenario),
+    plan = _PlanBuilder(scenario=scenario, source=worker_source(scenario),
                      overrides=tuple(overrides), base_seed=base.scenario.simulation.seed,
                      runs_dir=runs_dir)
     # raw draws 0, 1, ... until `draws` of them are physical plants: a rejected draw is
@@ -434,7 +468,8 @@ def plan_draws(
                          [Problem("--vary", f"only {physical} of {i} draws give a physical "
                                             f"plant ({draws} asked for); the first "
                                             f"rejected: {plan.first_rejected}")])
-    return finish_plan(plan.planned)
+    tasks, notes = finish_plan(plan.planned)
+    return MonteCarloPlan(tasks=tasks, warnings=notes, base=base.scenario)
 
 
 # ---------------------------------------------------------------------------------------
@@ -678,30 +713,25 @@ def run_montecarlo(
         On Ctrl-C: finished logs kept; the same study again resumes.
     """
     out = Path(outdir) if outdir is not None else default_outdir(scenario)
-    plan: dict[str, Any] = {}
+    plan: MonteCarloPlan | None = None
 
     def planner(runs_dir: Path) -> tuple[list[RunTask], list[str]]:
-        tasks, notes = plan_draws(scenario, vary, draws, runs_dir, seed=seed,
-                                  seeds_vary=seeds_vary, compare=compare,
-                                  overrides=overrides)
-        plan["base"] = load_scenario(scenario, overrides).scenario
-        plan["variants"] = list(dict.fromkeys(t.variant for t in tasks))
-        plan["keys"] = [k for k, _, _ in tasks[0].varied]
-        return tasks, notes
+        nonlocal plan
+        plan = plan_draws(scenario, vary, draws, runs_dir, seed=seed, seeds_vary=seeds_vary,
+                          compare=compare, overrides=overrides)
+        return plan.tasks, plan.warnings
 
     runs = run_study(planner, out, workers=workers, scheduler=scheduler, progress=progress)
-    keys, variants = plan["keys"], plan["variants"]
-    bounds = acceptance_bounds(plan["base"])
+    assert plan is not None  # run_study plans before it runs anything
+    keys, variants, rejected = plan.keys, plan.variants, plan.rejected
+    bounds = acceptance_bounds(plan.base)
     csv_path = write_csv(runs.rows, out / "summary.csv",
                          ("draw", "variant", "seed", *keys, "status", "reason", "log"))
-    title = f"{plan['base'].name}: {draws} draw(s) of {', '.join(keys)}"
-    n_rejected = len({r.draw for r in runs.rows if r.status == REJECTED})
-    if n_rejected:
-        title += f" ({n_rejected} unphysical draw(s) redrawn)"
+    title = f"{plan.base.name}: {draws} draw(s) of {', '.join(keys)}"
+    if rejected:
+        title += f" ({len(rejected)} unphysical draw(s) redrawn)"
     plot_path = write_robustness_plot(runs.rows, variants, bounds, out / "robustness.png",
                                       title)
-    rejected = list({r.draw: (r.draw, r.reason) for r in runs.rows
-                     if r.status == REJECTED}.values())
     return MonteCarloResult(keys=keys, variants=variants, rows=runs.rows, bounds=bounds,
                             stats=variant_stats(runs.rows, variants, bounds),
                             csv_path=csv_path, plot_path=plot_path, failed=runs.failed,

@@ -88,8 +88,8 @@ def test_draws_are_uniform_within_the_bounds_and_reproducible_from_the_seed():
 
 
 def test_plan_applies_each_draw_to_every_variant_of_it(tmp_path):
-    tasks, _ = plan_draws(SCENARIO, VARY, DRAWS, tmp_path, seed=7, seeds_vary=True,
-                          compare=COMPARE, overrides=SHORT)
+    tasks = plan_draws(SCENARIO, VARY, DRAWS, tmp_path, seed=7, seeds_vary=True,
+                       compare=COMPARE, overrides=SHORT).tasks
     assert len(tasks) == DRAWS * 2
     values = draw_values([Vary("controller.R", 0.02, 0.2),
                           Vary("disturbance.waves.sigma", 0.05, 0.3)], DRAWS, 7, True)
@@ -309,8 +309,8 @@ def test_bad_input_exits_2_naming_the_option_or_key(args, names, tmp_path):
 
 
 def test_plant_scale_short_names_draw_the_plant_multipliers(tmp_path):
-    tasks, _ = plan_draws(SCENARIO, ["added_mass=0.7:1.3", "buoyancy=0.98:1.02"], 2,
-                          tmp_path, overrides=SHORT)
+    tasks = plan_draws(SCENARIO, ["added_mass=0.7:1.3", "buoyancy=0.98:1.02"], 2,
+                       tmp_path, overrides=SHORT).tasks
     for t in tasks:
         scale = tomllib.loads(t.text)["plant"]["scale"]
         assert 0.7 <= scale["added_mass"] <= 1.3 and 0.98 <= scale["buoyancy"] <= 1.02
@@ -393,8 +393,8 @@ def test_unphysical_draws_are_rejected_and_redrawn_keeping_the_physical_ones(tmp
     index, values and log name the planner gave it before (when it planned raw draws
     0..N-1 only, the rejected ones as failed runs)."""
     vary, n = ["plant.scale.added_mass=0.5:1.0"], 6
-    tasks, _ = plan_draws("case2_test1", vary, n, tmp_path, seed=1,
-                          overrides=["simulation.duration=1"])
+    tasks = plan_draws("case2_test1", vary, n, tmp_path, seed=1,
+                       overrides=["simulation.duration=1"]).tasks
     rejected = [t for t in tasks if t.rejected]
     run = [t for t in tasks if not t.rejected]
     assert len(run) == n and rejected  # some raw draws in 0..N-1 are unphysical
