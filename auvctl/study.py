@@ -176,7 +176,8 @@ class Planner(Protocol):
 
 
 # ---------------------------------------------------------------------------------------
-# What the planners share: values as TOML text, file names, the plan's final checks
+# What the planners share: values as TOML text, the scenario as a worker names it, the
+# plan's final checks
 
 
 #: `scenario_value` of a key the resolved scenario has no value for
