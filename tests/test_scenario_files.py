@@ -19,7 +19,9 @@ from auvctl.scenario import (
     shipped_scenarios,
 )
 
-SHIPPED = ("case1_baseline", "case1_spiral", "case1_preview", "case2_test1", "case2_test2")
+#: the scenarios the package ships, written out (the tests below run on what it finds)
+SHIPPED = ("case1_baseline", "case1_preview", "case1_sensors", "case1_spiral", "case2_test1",
+           "case2_test2")
 
 
 def _write(tmp_path: Path, data: dict) -> Path:
@@ -39,10 +41,10 @@ def _one_problem(err: InputError, key: str) -> None:
 
 
 def test_the_shipped_scenarios_ship():
-    assert set(SHIPPED) <= set(shipped_scenarios())
+    assert shipped_scenarios() == sorted(SHIPPED)
 
 
-@pytest.mark.parametrize("name", SHIPPED)
+@pytest.mark.parametrize("name", shipped_scenarios())
 def test_shipped_scenario_loads_by_name_and_by_path(name):
     by_name = load_scenario(name)
     by_path = load_scenario(scenario_dir() / f"{name}.toml")
@@ -123,7 +125,7 @@ def test_missing_scenario_names_the_shipped_ones(tmp_path):
         load_scenario(tmp_path / "missing.toml")
 
 
-@pytest.mark.parametrize("name", SHIPPED)
+@pytest.mark.parametrize("name", shipped_scenarios())
 def test_to_toml_round_trips_to_an_equal_scenario(tmp_path, name):
     s = load_scenario(name).scenario
     text = s.to_toml()
