@@ -26,13 +26,11 @@ import dataclasses
 import math
 import multiprocessing
 import os
-import re
 import signal
 import warnings
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
-from hashlib import sha1
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -178,7 +176,8 @@ class Planner(Protocol):
 
 
 # ---------------------------------------------------------------------------------------
-# What the planners share: values as TOML text, file names, the plan's final checks
+# What the planners share: values as TOML text, the scenario as a worker names it, the
+# plan's final checks
 
 
 #: `scenario_value` of a key the resolved scenario has no value for
@@ -208,15 +207,6 @@ def value_text(v: Any) -> str:
     if isinstance(v, np.generic):
         v = v.item()
     return tomli_w.dumps({"v": v}).split("=", 1)[1].strip()
-
-
-def safe_name(text: str) -> str:
-    """``text`` usable in a file name: other characters become ``_``, plus a short hash of
-    ``text`` when any did (two values that sanitise alike stay apart)."""
-    safe = re.sub(r"[^A-Za-z0-9._+-]", "_", text)
-    if safe != text:
-        safe += "-" + sha1(text.encode()).hexdigest()[:6]
-    return safe
 
 
 def worker_source(scenario: str) -> str:
@@ -266,7 +256,7 @@ def execute_task(task: RunTask) -> RunRow:
     try:
         loaded = load_scenario(task.scenario, task.overrides)
         if loaded.text != task.text:
-            return task.row(FAILED, "the scenario file changed since the sweep was planned")
+            return task.row(FAILED, "the scenario file changed since the study was planned")
         with warnings.catch_warnings():
             # solver accuracy warnings would flood the terminal; every step's solver
             # status is in the log
@@ -391,7 +381,7 @@ def _run_dask(tasks: list[RunTask], client: Any) -> Iterator[RunRow]:
     try:
         # pure=False: a rerun must run again, not fetch a result the cluster remembers
         futures = {client.submit(execute_task, t, pure=False,
-                                 key=f"auvctl-sweep-{Path(t.log).stem}-{os.urandom(4).hex()}"): t
+                                 key=f"auvctl-study-{Path(t.log).stem}-{os.urandom(4).hex()}"): t
                    for t in tasks}
         for fut in as_completed(list(futures)):
             try:

@@ -1,6 +1,6 @@
 """What the commands of ``auvctl`` share: the consoles, the exit codes, user errors and
-warnings, loading a scenario, the output path and its writability, the progress of a run,
-its summary table, and the process exit.
+warnings, the output path and its writability, the progress of a run, its summary table,
+and the process exit (loading a scenario or a log's is `auvctl.log.load_scenario_or_log`).
 
 Exit codes: 0 success; 1 a run stopped early (diverged) or a sweep or montecarlo run
 failed; 2 a user error (bad scenario, missing or bad file, bad option), reported as one
@@ -36,8 +36,8 @@ from rich.table import Table
 
 from auvctl.errors import AuvctlError
 
-#: exit codes (also in the module docstring and docs/usage.md)
-EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+#: exit codes other than 0, success (also in the module docstring and docs/usage.md)
+EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 1, 2, 130
 
 
 def paragraphs(*texts: str) -> str:
@@ -82,6 +82,18 @@ def fail(message: str, code: int = EXIT_USAGE) -> None:
 def warn(message: str) -> None:
     """Print a warning in yellow on stderr."""
     err.print(f"[yellow]warning: {escape(message)}[/]")
+
+
+def warn_scenario(loaded: Any) -> None:
+    """Each warning of a `LoadedScenario`, prefixed with its source."""
+    for w in loaded.warnings:
+        warn(f"{loaded.source}: {w}")
+
+
+def wide_console(width: int) -> Console:
+    """The console for a wide table: ``out`` on a terminal; piped, one of ``width``
+    columns (rich assumes 80 without a terminal, and piped output need not fit them)."""
+    return out if out.is_terminal else Console(file=out.file, width=width, highlight=False)
 
 
 def split_list(text: str) -> list[str]:
@@ -228,19 +240,6 @@ def link_latest(path: Path) -> None:
         os.replace(tmp, latest)
     except OSError:  # no symlinks here (some file systems): keep the logs, skip the link
         tmp.unlink(missing_ok=True)
-
-
-def load_scenario_or_log(scenario: str | None, overrides: list[str],
-                         from_log: Path | None) -> Any:
-    """The `LoadedScenario` of a scenario file or shipped name, or the one stored in the
-    log ``from_log`` when given; ``overrides`` (``KEY=VALUE``) apply on top."""
-    from auvctl.scenario import load_scenario
-
-    if from_log is not None:
-        from auvctl.log import scenario_from_log
-
-        return scenario_from_log(from_log, overrides)
-    return load_scenario(str(scenario), overrides)
 
 
 def warn_solver_faults(result: Any) -> None:

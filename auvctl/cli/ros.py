@@ -17,11 +17,10 @@ from auvctl.cli.common import (
     end_run,
     err,
     fail,
-    load_scenario_or_log,
     paragraphs,
     run_progress,
     user_errors,
-    warn,
+    warn_scenario,
 )
 
 ros_app = typer.Typer(
@@ -53,10 +52,11 @@ def _ros_args(ctx: typer.Context) -> list[str]:
 def _loader(scenario: str, overrides: list[str]) -> Any:
     """``loaded_for(Ts)``: the scenario with the ROS parameter ``Ts`` applied, if given."""
     def loaded_for(Ts: float | None) -> Any:
+        from auvctl.scenario import load_scenario
+
         extra = [] if Ts is None else [f"simulation.Ts={Ts!r}"]
-        loaded = load_scenario_or_log(scenario, overrides + extra, None)
-        for w in loaded.warnings:
-            warn(f"{loaded.source}: {w}")
+        loaded = load_scenario(scenario, overrides + extra)
+        warn_scenario(loaded)
         return loaded
     return loaded_for
 

@@ -15,12 +15,11 @@ from auvctl.cli.common import (
     end_run,
     err,
     link_latest,
-    load_scenario_or_log,
     output_path,
     paragraphs,
     run_progress,
     user_errors,
-    warn,
+    warn_scenario,
     with_fast,
 )
 
@@ -104,9 +103,9 @@ def _load_checked(scenario: str | None, overrides: list[str], from_log: Path | N
     """The scenario (or the log's), its solver checked before the run rather than on every
     step, and its warnings said."""
     from auvctl.controller.factory import check_solver
+    from auvctl.log import load_scenario_or_log
 
     loaded = load_scenario_or_log(scenario, overrides, from_log)
     check_solver(loaded.scenario, loaded.origin)
-    for w in loaded.warnings:
-        warn(f"{loaded.source}: {w}")
+    warn_scenario(loaded)
     return loaded

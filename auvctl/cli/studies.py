@@ -1,5 +1,6 @@
 """What the study commands (``sweep``, ``montecarlo``) share: their parallelism options, the
-progress bar over runs, Ctrl-C, the list of failed runs and the format of a table cell."""
+progress bar over runs, Ctrl-C, the files written, the list of failed runs and the format
+of a table cell."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import typer
 from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-from auvctl.cli.common import EXIT_FAILED, EXIT_INTERRUPTED, err, fail
+from auvctl.cli.common import EXIT_FAILED, EXIT_INTERRUPTED, err, fail, out
 
 if TYPE_CHECKING:  # the study engine loads with the command, not with the CLI
     from auvctl.study import RunRow
@@ -31,6 +32,8 @@ SchedulerOption = Annotated[
 
 
 def fmt(v: Any) -> str:
+    """A table cell: empty for a missing value, ``—`` for NaN, a float to 3 significant
+    digits, anything else as text."""
     if v is None or v == "":
         return ""
     if isinstance(v, float):
@@ -38,7 +41,7 @@ def fmt(v: Any) -> str:
     return str(v)
 
 
-def run_study(name: str, where: Path, run: Callable[[Any], Any]) -> Any:
+def with_study_progress(name: str, where: Path, run: Callable[[Any], Any]) -> Any:
     """``run(on_run)`` under the study's progress bar; Ctrl-C ends the command (exit 130)
     saying where the finished runs are kept and that the same command resumes it."""
     progress, on_run = study_progress(name)
@@ -48,6 +51,16 @@ def run_study(name: str, where: Path, run: Callable[[Any], Any]) -> Any:
     except KeyboardInterrupt:
         fail(f"{name} interrupted; finished runs are kept in {where}/runs, and the same "
              "command resumes it", EXIT_INTERRUPTED)
+
+
+def print_study_files(res: Any, previous: str) -> None:
+    """How many runs were reused from a ``previous`` one (a sweep, a study), and where the
+    summary and the plot of the study ``res`` were written."""
+    if res.skipped:
+        out.print(f"{res.skipped} run(s) reused from a previous {previous}")
+    out.print(f"summary written to [bold]{escape(str(res.csv_path))}[/]", soft_wrap=True)
+    if res.plot_path is not None:
+        out.print(f"plot written to [bold]{escape(str(res.plot_path))}[/]", soft_wrap=True)
 
 
 def fail_on_failed_runs(res: Any) -> None:
