@@ -455,13 +455,17 @@ def test_sigint_to_a_real_simulate_keeps_the_partial_log_and_exits_130(tmp_path)
 # --- the exit: no interpreter teardown when nothing needs it ------------------------------
 
 _EXIT_PROBE = """
-import atexit, sys, threading, time
+import atexit, sys, threading
 atexit.register(lambda: print("teardown ran", flush=True))
-if sys.argv[1] == "thread":  # a command that left a thread running
-    threading.Thread(target=time.sleep, args=(3.0,)).start()
+done = threading.Event()
+if sys.argv[1] == "thread":  # a command that left a thread running (until main is done,
+    threading.Thread(target=done.wait, args=(120.0,)).start()  # however slow the machine)
 sys.argv = ["auvctl", *sys.argv[2:]]
 from auvctl.cli import main
-main()
+try:
+    main()
+finally:
+    done.set()
 """
 
 
