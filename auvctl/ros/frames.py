@@ -103,11 +103,16 @@ def _check(frames: str) -> None:
         raise ValueError(f"frames must be one of {FRAMES}, not {frames!r}")
 
 
+def _mapped(half_turn: Array, v: Array, frames: Frames) -> Array:
+    """``v`` through ``half_turn`` for ENU, a copy of it for NED."""
+    _check(frames)
+    v = np.asarray(v, dtype=float)
+    return half_turn @ v if frames == "enu" else v.copy()
+
+
 def position_to_wire(p_ned: Array, frames: Frames) -> Array:
     """World position (m) from NED to the wire's frame."""
-    _check(frames)
-    p = np.asarray(p_ned, dtype=float)
-    return A_WORLD @ p if frames == "enu" else p.copy()
+    return _mapped(A_WORLD, p_ned, frames)
 
 
 def position_from_wire(p: Array, frames: Frames) -> Array:
@@ -117,9 +122,7 @@ def position_from_wire(p: Array, frames: Frames) -> Array:
 
 def body_to_wire(v_frd: Array, frames: Frames) -> Array:
     """A body-frame vector (velocity, angular rate, force, moment) from FRD to the wire."""
-    _check(frames)
-    v = np.asarray(v_frd, dtype=float)
-    return B_BODY @ v if frames == "enu" else v.copy()
+    return _mapped(B_BODY, v_frd, frames)
 
 
 def body_from_wire(v: Array, frames: Frames) -> Array:
