@@ -110,6 +110,15 @@ def test_baseline_rejected_answer_is_re_solved_and_used():
     assert first.status == SolveStatus.INACCURATE
     assert positional_velocity_excess(model, x, ctrl.mpc.tau.value, ctrl.N, v_max) > 1e-5
     # the controller's step: rejected, re-solved, and the re-solved plan used
+    solve, calls = ctrl.solve, []
+
+    def counted(*args, **kwargs):
+        r = solve(*args, **kwargs)
+        calls.append((r.time, r.iterations))  # as returned, before the record is amended
+        return r
+
+    counted.solver = solve.solver
+    ctrl.solve = counted
     out = ctrl.step(k, k * ctrl.Ts, x, x_prev, tau_prev)
     rec = out.solves["mpc"]
     assert rec.fallback == Fallback.NONE and rec.status == SolveStatus.OPTIMAL, rec
@@ -118,8 +127,10 @@ def test_baseline_rejected_answer_is_re_solved_and_used():
     plan = np.asarray(ctrl.mpc.tau.value)
     assert positional_velocity_excess(model, x, plan, ctrl.N, v_max) <= BOUND_TOL
     np.testing.assert_array_equal(out.tau, plan[0])  # this plan's input is applied
-    # both solves are counted: more iterations and time than the first alone
-    assert rec.iterations > first.iterations and rec.time > first.time
+    # both solves of the step are counted: their times and iterations added up
+    assert len(calls) == 2
+    assert rec.time == calls[0][0] + calls[1][0]
+    assert rec.iterations == calls[0][1] + calls[1][1] > first.iterations
 
 
 def test_baseline_without_the_re_solve_falls_back_on_that_step(monkeypatch):
