@@ -16,6 +16,7 @@ that reads them:
 - ``[measurement]``: `auvctl.sensors`
 - ``[estimator]``: `auvctl.estimator.settings`
 - ``[[faults]]``: `auvctl.faults`
+- ``[[obstacles]]``, ``[avoidance]``: `auvctl.obstacles`
 
 `Scenario` adds the checks that need several sections (the plant's and the hold's scaled
 vehicles, the direct interface only for the proposed controller, faults that fit the
@@ -51,6 +52,7 @@ from auvctl.environment import DisturbanceSettings
 from auvctl.errors import InputError, Problem
 from auvctl.estimator.settings import EstimatorSettings
 from auvctl.faults import FaultSettings, check_faults
+from auvctl.obstacles import AvoidanceSettings, ObstacleSettings, check_obstacle_poses
 from auvctl.reference import ReferenceSettings
 from auvctl.sensors import MeasurementSettings
 from auvctl.simulation import InitialState, PlantSettings, SimulationSettings
@@ -132,6 +134,10 @@ class Scenario(StrictModel):
     """The simulated plant when it differs from the model (default the model)."""
     faults: list[FaultSettings] = Field(default_factory=list)
     """Thruster faults, ``[[faults]]`` (docs/scenario.md#faults; default none)."""
+    obstacles: list[ObstacleSettings] = Field(default_factory=list)
+    """Fixed and moving obstacles, ``[[obstacles]]`` (docs/obstacles.md; default none)."""
+    avoidance: AvoidanceSettings = AvoidanceSettings()
+    """How the QPs keep clear of the obstacles (read only when there are some)."""
 
     @model_validator(mode="wrap")
     @classmethod
@@ -177,6 +183,30 @@ class Scenario(StrictModel):
         return self
 
     @model_validator(mode="after")
+    def _obstacles_clear_of_the_poses(self) -> Scenario:
+        if not self.obstacles:
+            return self
+        if self.solver.formulation != "condensed":
+            raise KeyedValueError("solver.formulation", 'obstacles are carried by the '
+                                  'condensed QPs so far: formulation = "condensed" (or '
+                                  'preset = "fast")')
+        if self.controller.type != "velocity":
+            raise KeyedValueError("controller.type", 'obstacles are avoided by the '
+                                  'proposed controller only (type = "velocity")')
+        try:
+            hull = load_vehicle(self.vehicle).spec.hull_radius
+        except (InputError, OSError):
+            return self  # the vehicle's own error, reported where the run loads it
+        if hull is None:
+            raise KeyedValueError("obstacles", f"the vehicle file {self.vehicle!r} gives no "
+                                  "hull_radius (m): the size kept clear of obstacles")
+        sim = self.simulation
+        check_obstacle_poses(self.obstacles, np.asarray(self.initial.eta[:3]),
+                             _goal_position(self.reference), hull, self.avoidance.margin,
+                             sim.steps * sim.Ts)
+        return self
+
+    @model_validator(mode="after")
     def _hold_mass_valid(self) -> Scenario:
         hold = self.controller.hold_mass
         if hold.is_model:
@@ -215,7 +245,21 @@ class Scenario(StrictModel):
         data = self.model_dump(mode="json", exclude_none=True, exclude=exclude)
         if not data["faults"]:  # a scenario without faults reads as it did before them
             del data["faults"]
+        if not data["obstacles"]:  # nor one without obstacles
+            del data["obstacles"]
+            if self.avoidance == AvoidanceSettings():
+                del data["avoidance"]
         return tomli_w.dumps(data)
+
+
+def _goal_position(reference: Any) -> np.ndarray | None:
+    """The position the vehicle comes to rest at: the docking pose's, else a waypoint
+    reference's last point (held), else None (a spiral without docking)."""
+    if reference.docking is not None:
+        return np.asarray(reference.docking.pose[:3], dtype=float)
+    if reference.type == "waypoints":
+        return np.asarray(reference.points[-1], dtype=float)
+    return None
 
 
 @dataclass

@@ -111,6 +111,9 @@ class VehicleFile(StrictModel):
     linear_damping: LinearDamping | None = None
     #: none: the vehicle is driven by the six generalised forces within ``[limits]``
     thrusters: list[ThrusterSpec] = Field(default_factory=list)
+    #: m, the radius of the hull sphere round the body origin that obstacle avoidance
+    #: keeps clear (docs/obstacles.md); none: the vehicle cannot run among obstacles
+    hull_radius: PositiveFloat | None = None
 
     @model_validator(mode="after")
     def _thruster_tables(self) -> VehicleFile:
