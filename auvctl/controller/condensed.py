@@ -38,6 +38,7 @@ if TYPE_CHECKING:
 
     from auvctl.controller.fast_kernel import ControllerKernels
     from auvctl.controller.formulation import QPSpec
+    from auvctl.controller.obstacle_rows import ObstacleRows
 
 
 def _chol_upper(H: Array) -> Array:
@@ -408,7 +409,8 @@ class _CondensedBase:
     """Shared constraint rows of both condensed problems."""
 
     def __init__(self, N: int, Nu: int, Bnu: Array, limits: ConstraintSet, n_extra_ineq: int,
-                 n_eq: int, pred: CondensedPrediction | None = None):
+                 n_eq: int, pred: CondensedPrediction | None = None,
+                 obstacles: ObstacleRows | None = None):
         self.N, self.Nu = N, Nu
         # a shared prediction may scale the inputs by other bounds than these (the
         # governor's are tightened); the input rows below say lo <= u <= hi of `limits`
@@ -417,7 +419,15 @@ class _CondensedBase:
         m = self.pred.m
         n = m * Nu
         n_ineq = 2 * n + 2 * 3 * N + 2 * N + n_extra_ineq
-        self.qp = DenseQP(n, n_ineq, n_eq)
+        #: the plan's entries (the QP's ``n`` but for the obstacles' slacks)
+        self.n_u = n
+        if obstacles is None:
+            self.qp = DenseQP(n, n_ineq, n_eq)
+        else:  # the obstacles' rows and slacks after the plain QP's (docs/obstacles.md)
+            from auvctl.controller.obstacle_rows import ObstacleQP
+
+            self.qp = ObstacleQP(n, n_ineq, n_eq, obstacles, self.pred)
+        self.obstacles = obstacles
         self.tau_scale_t = np.tile(self.pred.tau_scale, Nu)
         self.vmax_t = np.tile(limits.velocity_max, N)
         # `_bounds` writes [T; -T; Gv; -Gv; Gt; -Gt]: pairs of row blocks that are one
@@ -501,16 +511,31 @@ class _CondensedBase:
         G, f = self.pred.rows("dx", self.Nu - 1, slice(6, 12))
         return G, -f
 
+    def _u(self) -> Array:
+        """The solution's scaled plan ``Delta U / scale`` (without the obstacles' slacks)."""
+        return np.asarray(self.qp.solution, dtype=float)[: self.pred.m * self.Nu]
+
     def plan(self) -> Array:
         """The optimal ``Delta U`` as (Nu, m): N and N m, or N (thruster forces)."""
-        u = np.asarray(self.qp.solution, dtype=float) * self.tau_scale_t
+        u = self._u() * self.tau_scale_t
         return u.reshape(self.Nu, self.pred.m)
 
     def predicted_dnu(self) -> Array:
         """Predicted ``Delta nu(k+j|k)``, ``j = 1..N``, (N, 6)."""
         p = self.pred
-        dx = p.DX_free + (p.Gdx @ self.qp.solution).reshape(self.N, 12)
+        dx = p.DX_free + (p.Gdx @ self._u()).reshape(self.N, 12)
         return dx[:, 6:]
+
+    def predicted_positions(self) -> Array:
+        """Predicted positions ``p(k+j|k)``, ``j = 1..N``, (N, 3), m."""
+        p = self.pred
+        return (p.X_free + (p.Gx @ self._u()).reshape(self.N, 12))[:, :3]
+
+    def obstacle_slack(self) -> float:
+        """The largest obstacle slack of the solution, m (0 without obstacles)."""
+        if self.obstacles is None:
+            return 0.0
+        return float(np.max(self.qp.slack(), initial=0.0))
 
     @property
     def problem(self) -> cp.Problem:
@@ -538,11 +563,12 @@ class CondensedGovernor(_CondensedBase):
     """
 
     def __init__(self, N: int, Nu: int, Bnu: Array, limits: ConstraintSet, P: Array,
-                 eps: float = 1e-6, pred: CondensedPrediction | None = None):
+                 eps: float = 1e-6, pred: CondensedPrediction | None = None,
+                 obstacles: ObstacleRows | None = None):
         lo, hi = limits.box_lo, limits.box_hi
         self.box_rows = [(i, +1, hi[i]) for i in range(3) if np.isfinite(hi[i])]
         self.box_rows += [(i, -1, -lo[i]) for i in range(3) if np.isfinite(lo[i])]
-        super().__init__(N, Nu, Bnu, limits, len(self.box_rows), 6, pred)
+        super().__init__(N, Nu, Bnu, limits, len(self.box_rows), 6, pred, obstacles)
         self.LP_T = np.linalg.cholesky(0.5 * (P + P.T)).T
         # eps ||Delta u / scale||^2 with this problem's scale (the tightened tau_max;
         # the thrusters' own), whatever the shared prediction's scaling: the same QP as
@@ -553,7 +579,7 @@ class CondensedGovernor(_CondensedBase):
         self._box = (np.array([i for i, _, _ in self.box_rows], dtype=np.int64),
                      np.array([sg for _, sg, _ in self.box_rows], dtype=float),
                      np.array([b for _, _, b in self.box_rows], dtype=float))
-        self._M = np.empty((6, self.qp.n))
+        self._M = np.empty((6, self.n_u))
 
     def update(self, model: LPVModel, x: Array, x_prev: Array, tau_prev: Array,
                y_d: Array, schedule: StageSchedule | None = None) -> None:
@@ -573,7 +599,7 @@ class CondensedGovernor(_CondensedBase):
             self.qp.set_two_sided(H, g, float(c), self._A, self._upper, self._lower, E, e)
             return
         A, up, lo = self._rows_into(tau_prev)
-        row = self.qp.n + 4 * self.N
+        row = self.n_u + 4 * self.N
         for i, sign, b in self.box_rows:  # one-sided rows, after the two-sided ones
             np.multiply(sign, GN[i], out=A[row])
             up[row] = b - sign * fN[i]
@@ -586,7 +612,7 @@ class CondensedGovernor(_CondensedBase):
 
     def reference(self) -> Array:
         """``r(k) = y(k+N|k)`` of the solution."""
-        return self._fN + self._GN @ self.qp.solution
+        return self._fN + self._GN @ self._u()
 
     def objective(self) -> float:
         """``||r - y^d||_P^2 + eps ||Delta u / scale||^2`` of the solution."""
@@ -599,8 +625,9 @@ class CondensedMPC(_CondensedBase):
 
     def __init__(self, N: int, Nu: int, Bnu: Array, limits: ConstraintSet, Q1: Array,
                  Q2: Array, R: Array, pred: CondensedPrediction | None = None,
-                 allocation: AllocationTerm | None = None):
-        super().__init__(N, Nu, Bnu, limits, 0, 12, pred)
+                 allocation: AllocationTerm | None = None,
+                 obstacles: ObstacleRows | None = None):
+        super().__init__(N, Nu, Bnu, limits, 0, 12, pred, obstacles)
         # costs divided by the largest weight (order-one numbers), multiplied back in
         # `objective`; R acts on the increments scaled by the input's scale
         self.cost_scale = float(max(np.abs(Q1).max(), np.abs(Q2).max(), 1e-12))
@@ -613,7 +640,7 @@ class CondensedMPC(_CondensedBase):
         self._R_only = self.Rbar
         if allocation is not None:
             self._set_allocation(allocation)
-        n = self.qp.n
+        n = self.n_u
         # the compiled update's scratch (`_mpc_data`)
         self._Y = np.empty((6 * (N - 1), n))
         self._QY = np.empty((6 * (N - 1), n))
@@ -728,19 +755,6 @@ class CondensedWorkspaceRecovery(CondensedGovernor):
         self.qp.set(Hq, g, float(w * (c @ c)), np.vstack(G), np.concatenate(h),
                     np.hstack((E, np.zeros((len(E), 3)))), e)
 
-    def _u(self) -> Array:
-        return np.asarray(self.qp.solution, dtype=float)[: self.pred.m * self.Nu]
-
-    def reference(self) -> Array:
-        return self._fN + self._GN @ self._u()
-
-    def plan(self) -> Array:
-        return (self._u() * self.tau_scale_t).reshape(self.Nu, self.pred.m)
-
-    def predicted_dnu(self) -> Array:
-        p = self.pred
-        return (p.DX_free + (p.Gdx @ self._u()).reshape(self.N, 12))[:, 6:]
-
 
 @dataclass(frozen=True)
 class CondensedFormulation:
@@ -761,9 +775,10 @@ class CondensedFormulation:
         pred = CondensedPrediction(N, Nu, Bnu, spec.limits.inputs.scale)
         eps = {} if spec.limits.thrust is None else {"eps": THRUSTER_GOVERNOR_EPS}
         return cls(
-            governor=CondensedGovernor(N, Nu, Bnu, spec.gov_limits, w.P, pred=pred, **eps),
+            governor=CondensedGovernor(N, Nu, Bnu, spec.gov_limits, w.P, pred=pred,
+                                       obstacles=spec.obstacles, **eps),
             mpc=CondensedMPC(N, Nu, Bnu, spec.limits, w.Q1, w.Q2, w.R, pred=pred,
-                             allocation=spec.allocation),
+                             allocation=spec.allocation, obstacles=spec.obstacles),
             recovery=(CondensedWorkspaceRecovery(N, Nu, Bnu, spec.gov_limits, w.P)
                       if spec.limits.boxed else None))
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from auvctl.controller.allocation_term import DEFAULT_ALLOCATION_WEIGHT
@@ -19,6 +21,9 @@ from auvctl.reference import Reference
 from auvctl.scenario import Scenario
 from auvctl.thrusters import Thrusters
 from auvctl.vehicle import Vehicle
+
+if TYPE_CHECKING:
+    from auvctl.controller.obstacle_rows import ObstacleRows
 
 
 def constraint_set(s: Scenario, vehicle: Vehicle | None = None) -> ConstraintSet:
@@ -95,9 +100,23 @@ def build_controller(s: Scenario, vehicle: Vehicle, reference: Reference) -> Con
         hold_model=None if c.hold_mass.is_model else c.hold_mass.build_vehicle(vehicle),
         allocation_weight=(DEFAULT_ALLOCATION_WEIGHT if c.allocation_weight is None
                            else c.allocation_weight),
+        obstacles=obstacle_rows(s, vehicle),
     )
     return VelocityFormMPC(vehicle, reference, s.simulation.Ts, c.N, c.Nu,
                            weights(s, vehicle), constraint_set(s, vehicle), solve, options)
+
+
+def obstacle_rows(s: Scenario, vehicle: Vehicle) -> ObstacleRows | None:
+    """The QPs' obstacle rows of a scenario's ``[[obstacles]]`` (None: none)."""
+    if not s.obstacles:
+        return None
+    from auvctl.controller.obstacle_rows import ObstacleRows
+    from auvctl.obstacles import obstacles_from
+
+    c = s.controller
+    return ObstacleRows(obstacles_from(s.obstacles), float(vehicle.spec.hull_radius),
+                        s.avoidance, s.simulation.Ts, c.N, c.Nu,
+                        float(np.linalg.norm(s.limits.velocity_max)))
 
 
 def build_pid(s: Scenario, vehicle: Vehicle, reference: Reference) -> Controller:

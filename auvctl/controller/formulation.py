@@ -29,6 +29,7 @@ if TYPE_CHECKING:
     from auvctl.controller.condensed import DenseQP
     from auvctl.controller.fast_kernel import ControllerKernels
     from auvctl.controller.lpv import LPVModel, StageSchedule
+    from auvctl.controller.obstacle_rows import ObstacleRows
     from auvctl.controller.velocity_mpc import MPCWeights
 
 
@@ -56,6 +57,8 @@ class QPSpec:
     variable_b: bool = False
     #: the MPC's allocation term of a vehicle with thrusters (None: none)
     allocation: AllocationTerm | None = None
+    #: the obstacles' rows of both QPs (condensed form only so far; None: none)
+    obstacles: ObstacleRows | None = None
 
 
 class StepData(NamedTuple):

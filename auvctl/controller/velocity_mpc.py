@@ -67,6 +67,7 @@ from auvctl.vehicle import Vehicle
 
 if TYPE_CHECKING:
     from auvctl.controller.fast_kernel import ControllerKernels
+    from auvctl.controller.obstacle_rows import ObstacleRows
 
 
 @dataclass(frozen=True)
@@ -108,6 +109,8 @@ def select_Q(y_d: Array, y_d_prev: Array, weights: MPCWeights) -> tuple[Array, b
 #: pays for importing numba and loading the kernels (as the plant's `COMPILE_AFTER`); a
 #: scenario run that reaches it takes them from the start (`auvctl.jit.kernels_from`)
 KERNELS_AFTER = 250
+#: the largest obstacle slack (m) of a skip trial's plan that still counts as a witness
+OBSTACLE_WITNESS_TOL = 1e-6
 
 #: Settings of the one more accurate re-solve of a QP whose "almost solved" answer failed
 #: its check, per solver (merged over the solver's options for that call only). Clarabel:
@@ -297,6 +300,8 @@ class VelocityMPCOptions:
     kernels_after: int = KERNELS_AFTER
     hold_model: Vehicle | None = None
     allocation_weight: float = DEFAULT_ALLOCATION_WEIGHT
+    #: the obstacles' rows (condensed formulation only; None: no obstacles)
+    obstacles: ObstacleRows | None = None
 
     def __post_init__(self) -> None:
         if self.hold_model is not None and self.scheduling != "frozen":
@@ -423,7 +428,8 @@ class VelocityFormMPC:
             N, Nu, self._Bnu, limits, self.gov_limits, weights, preview=bool(options.preview),
             scheduled=options.scheduling == "predicted",
             variable_b=options.hold_model is not None,
-            allocation=self._allocation_term(options.allocation_weight)))
+            allocation=self._allocation_term(options.allocation_weight),
+            obstacles=options.obstacles))
         self._init_kernels(options)
         self.memory = PlanMemory(Nu, self._Bnu.shape[1])
         self.r_prev: Array | None = None
@@ -669,6 +675,11 @@ class VelocityFormMPC:
         why = rec.message or rec.status.name
         if rec.status in USABLE:
             why = self._check_plan(*data, self.mpc.plan(), self.gov_limits, target, schedule)
+            if not why and self.options.obstacles is not None:
+                # the governor carries the same rows: a witness keeps clear of them
+                slack = self.mpc.obstacle_slack()
+                if slack > OBSTACLE_WITNESS_TOL:
+                    why = f"obstacle slack {slack:.2e} m"
         return rec, why
 
     def _solve_pair(self, data: StepData, y_d: Array, use_Q2: bool,
@@ -751,6 +762,8 @@ class VelocityFormMPC:
         if self._kernels_pending and self._steps >= self.kernels_after:
             self._load_kernels()
         self._steps += 1
+        if self.options.obstacles is not None:  # the rows linearise along the last plan
+            self.options.obstacles.begin_step(t, self._schedule_plan)
         y_d = self.reference.at_step(k)
         _, use_Q2 = select_Q(y_d, self.reference.at_step(k - 1), self.weights)
         self._select_input_model(use_Q2)

@@ -1,0 +1,198 @@
+"""The obstacles' rows of the condensed QPs (docs/obstacles.md#rows).
+
+Per obstacle in reach (at most ``K = max_in_reach``, the nearest) and per predicted stage
+``j = 1..N``, the half-space
+
+    n_j^T p(k+j|k) >= n_j^T c(t_k + j Ts) + rho + hull_radius + margin - s
+
+with ``n_j`` the unit normal from the obstacle's centre (for a cylinder horizontal) to
+the stage's *linearisation point*: the position of stage ``j`` along the previous plan
+shifted by one step, re-predicted from ``x(k)`` (the free response when there is no
+plan). A point inside the obstacle gives the same row: the half-space is the tangent
+plane at its projection onto the inflated surface. One slack ``s >= 0`` per obstacle
+carries the exact L1 penalty ``slack_weight s`` and the quadratic ``slack_quadratic s^2``.
+
+The block has a fixed size, ``K N`` rows and ``K`` slack variables (and ``K`` rows
+``s >= 0``), so the QP's shapes never change: an unused slot, or a stage of a cylinder
+outside its depth range, is the row ``-s <= 1``, never active. `ObstacleQP` is the
+`DenseQP` with the block: the QPs' updates write the plain QP as before (numpy or the
+compiled kernels) and it appends the block.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from auvctl.controller.condensed import NO_LOWER, DenseQP
+from auvctl.kinematics import Array
+from auvctl.obstacles import AvoidanceSettings, Obstacle
+
+if TYPE_CHECKING:
+    from auvctl.controller.condensed import CondensedPrediction
+
+
+class ObstacleRows:
+    """The obstacles of a run and one step's geometry, shared by the QPs of the step.
+
+    Parameters
+    ----------
+    obstacles : sequence of Obstacle
+    hull_radius : float
+        m
+    settings : AvoidanceSettings
+    Ts : float
+        s
+    N, Nu : int
+    reach_speed : float
+        m/s, the fastest the vehicle can move (the norm of the velocity bounds): an
+        obstacle whose inflated surface stays farther than ``N Ts reach_speed`` from the
+        vehicle over the horizon is out of reach and carries no rows.
+    """
+
+    def __init__(self, obstacles: Sequence[Obstacle], hull_radius: float,
+                 settings: AvoidanceSettings, Ts: float, N: int, Nu: int,
+                 reach_speed: float):
+        self.obstacles = list(obstacles)
+        self.K = int(settings.max_in_reach)
+        self.N, self.Nu, self.Ts = N, Nu, float(Ts)
+        self.grow = float(hull_radius + settings.margin)
+        self.hull_radius = float(hull_radius)
+        self.weight, self.quadratic = float(settings.slack_weight), float(settings.slack_quadratic)
+        self.reach = N * self.Ts * float(reach_speed)
+        self.t = 0.0
+        self._plan: Array | None = None
+        self._token = 0
+        self._cached: tuple | None = None
+        #: the obstacle (index) of each slot of the last geometry, -1: unused
+        self.slots = np.full(self.K, -1)
+
+    def begin_step(self, t: float, previous_plan: Array | None) -> None:
+        """A new step at time ``t`` (s); ``previous_plan``: the last step's ``Delta U``
+        (Nu, m) in the input's units, None when it made none."""
+        self.t = float(t)
+        self._plan = None if previous_plan is None else np.array(previous_plan, dtype=float)
+        self._token += 1
+
+    def linearisation_points(self, pred: CondensedPrediction) -> Array:
+        """The stages' positions (N, 3), m, along the previous plan shifted by one step
+        (its last increment 0), predicted from this step's state; the free response
+        without a plan."""
+        X = pred.X_free
+        if self._plan is None:
+            return X[:, :3].copy()
+        u = np.zeros_like(self._plan)
+        u[:-1] = self._plan[1:]
+        u = (u / pred.tau_scale[None, :]).ravel()
+        return (X + (pred.Gx @ u).reshape(self.N, 12))[:, :3]
+
+    def geometry(self, pred: CondensedPrediction) -> tuple[Array, Array, Array]:
+        """The step's normals (K, N, 3), right-hand sides ``n^T c + rho + grow`` (K, N), m,
+        and active stages (K, N), bool; computed once per step (`begin_step`) and shared
+        by its QPs (so the MPC's trial plan is a witness for the governor's rows)."""
+        if self._cached is not None and self._cached[0] == self._token and self._token:
+            return self._cached[1]
+        N, K = self.N, self.K
+        pts = self.linearisation_points(pred)
+        here = pred.X_free[0, :3] - pred.DX_free[0, :3]  # x(k)'s position
+        times = self.t + self.Ts * np.arange(1, N + 1)
+        normals, rhs = np.zeros((K, N, 3)), np.ones((K, N))
+        active = np.zeros((K, N), dtype=bool)
+        gaps = []
+        for i, o in enumerate(self.obstacles):
+            gap = float(np.min(np.linalg.norm(o.offset(here, times), axis=-1)))
+            gap -= o.radius + self.grow
+            if gap <= self.reach:
+                gaps.append((gap, i))
+        self.slots[:] = -1
+        for slot, (_, i) in enumerate(sorted(gaps)[:K]):
+            o = self.obstacles[i]
+            self.slots[slot] = i
+            d = o.offset(pts, times)
+            norm = np.linalg.norm(d, axis=-1)
+            # a point on the centre (line): the normal toward the vehicle's position
+            fallback = o.offset(here, times)
+            fb_norm = np.linalg.norm(fallback, axis=-1)
+            small = norm < 1e-9
+            d[small] = np.where(fb_norm[small, None] > 1e-9, fallback[small],
+                                np.array([1.0, 0.0, 0.0]))
+            n = d / np.linalg.norm(d, axis=-1, keepdims=True)
+            normals[slot] = n
+            rhs[slot] = np.einsum("jc,jc->j", n, o.center_at(times)) + o.radius + self.grow
+            active[slot] = o.in_depth(pts[:, 2], times, self.grow)
+        out = (normals, rhs, active)
+        self._cached = (self._token, out)
+        return out
+
+    def rows(self, pred: CondensedPrediction) -> tuple[Array, Array]:
+        """The block's rows in the plain decision vector ``u`` and their upper bounds:
+        ``-n^T Gamma_j u <= n^T f_j - rhs`` (K N rows), the slack's column not included;
+        inactive rows are zero with the bound 1."""
+        normals, rhs, active = self.geometry(pred)
+        N = self.N
+        Gp = pred.Gx.reshape(N, 12, -1)[:, :3]
+        A = -np.einsum("kjc,jcn->kjn", normals, Gp)
+        up = np.einsum("kjc,jc->kj", normals, pred.X_free[:, :3]) - rhs
+        A[~active] = 0.0
+        up[~active] = 1.0
+        return A.reshape(self.K * N, -1), up.ravel()
+
+
+class ObstacleQP(DenseQP):
+    """A `DenseQP` in ``z = [u; s]`` whose two-sided rows are the plain QP's (written by
+    `set_two_sided` in ``u``, as without obstacles) followed by the obstacles' block and
+    ``s >= 0``; the cost adds ``slack_weight s + slack_quadratic s^2`` per slack (in
+    ``u^T H u + 2 g^T u``: ``H_ss = slack_quadratic``, ``g_s = slack_weight / 2``).
+
+    Parameters
+    ----------
+    n, m_ineq, m_eq : int
+        The plain QP's sizes.
+    block : ObstacleRows
+    pred : CondensedPrediction
+        The prediction the plain QP's data were computed from (read at each `set_two_sided`).
+    """
+
+    def __init__(self, n: int, m_ineq: int, m_eq: int, block: ObstacleRows,
+                 pred: CondensedPrediction):
+        K, N = block.K, block.N
+        super().__init__(n + K, m_ineq + K * N + K, m_eq)
+        self.n_plain, self.block, self.pred = n, block, pred
+        self._H = np.zeros((n + K, n + K))
+        self._H[n:, n:] = block.quadratic * np.eye(K)
+        self._g = np.zeros(n + K)
+        self._g[n:] = 0.5 * block.weight
+        self._m_two = -1  # the plain QP's two-sided rows: known at the first write
+        self._E = np.zeros((m_eq, n + K))
+
+    def set_two_sided(self, Hq: Array, g: Array, c: float, A: Array, upper: Array,
+                      lower: Array, E: Array | None = None, e: Array | None = None) -> None:
+        """`DenseQP.set_two_sided` with the plain QP's data (in ``u``); the block is added."""
+        n, m = self.n_plain, len(A)
+        if m != self._m_two:  # the buffers, sized on the first write
+            self._resize(m)
+        self._H[:n, :n] = Hq
+        self._g[:n] = g
+        self._A[:m, :n], self._up[:m], self._lo[:m] = A, upper, lower
+        A_obs, up_obs = self.block.rows(self.pred)
+        k = m + len(A_obs)
+        self._A[m:k, :n], self._up[m:k] = A_obs, up_obs
+        if E is not None and len(E):
+            self._E[:, :n] = E
+        super().set_two_sided(self._H, self._g, c, self._A, self._up, self._lo,
+                              self._E if E is not None else None, e)
+
+    def _resize(self, m: int) -> None:
+        K, N, n = self.block.K, self.block.N, self.n_plain
+        self._A = np.zeros((m + K * N + K, n + K))
+        self._A[m + np.arange(K * N), n + np.repeat(np.arange(K), N)] = -1.0
+        self._A[m + K * N:, n:] = -np.eye(K)
+        self._up = np.zeros(m + K * N + K)
+        self._lo = np.full(m + K * N + K, NO_LOWER)
+        self._m_two = m
+
+    def slack(self) -> Array:
+        """The slacks of the last solution (K,), m."""
+        return np.asarray(self.solution, dtype=float)[self.n_plain:]
