@@ -59,6 +59,7 @@ nav:
   - Getting started: usage.md
   - Conventions: conventions.md
   - The QPs as implemented: qps.md
+  - Obstacles: obstacles.md
   - Scenario files: scenario.md
   - Log files: log.md
   - Vehicle file: vehicle.md
