@@ -147,6 +147,34 @@ class Obstacle:
         return np.where((d > 0) | (h > 0), outside, np.maximum(d, h))
 
 
+@dataclass(frozen=True)
+class ObstacleStep:
+    """What the controller did about the obstacles at one step (`ControlStep.obstacles`).
+
+    Attributes
+    ----------
+    slots : (K,) int array
+        The obstacle (its index in ``[[obstacles]]``) of each slot of the row block, -1 for
+        an unused slot (``K = avoidance.max_in_reach``).
+    active_rows : (K,) int array
+        Per slot, how many of its ``N`` rows hold with equality (within 1e-6 m) in the
+        applied plan: the stages at which the plan touches the inflated obstacle.
+    slack : (K,) array
+        The MPC's slack per slot, m (0 for an unused slot).
+    aim : (3,) array
+        The position the governor aimed at, m (NED): ``y^d``'s, or the look-ahead point
+        round an obstacle in the way.
+    stuck : bool
+        The vehicle is slow against an obstacle's rows while its error grows.
+    """
+
+    slots: Array
+    active_rows: Array
+    slack: Array
+    aim: Array
+    stuck: bool = False
+
+
 def obstacles_from(records: Sequence[ObstacleSettings]) -> list[Obstacle]:
     """The obstacles of ``[[obstacles]]`` tables."""
     return [Obstacle.from_settings(o) for o in records]

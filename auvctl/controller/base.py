@@ -5,11 +5,14 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from enum import IntEnum
 from functools import cached_property
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
 from auvctl.kinematics import Array
+
+if TYPE_CHECKING:
+    from auvctl.obstacles import ObstacleStep
 
 #: what bad numbers in a QP's data raise (a factorisation of the model of a diverging
 #: plant, say): counted as a failed solve, never a crash. A CVXPY solve adds CVXPY's
@@ -198,6 +201,9 @@ class ControlStep:
         (`auvctl.thrusters`) and the plant is driven by ``F``. None: driven by ``tau``.
     thrust_clipped : (n,) array or None
         What the clip to the thruster bounds added to ``F(k)`` (N), as ``tau_clipped``.
+    obstacles : ObstacleStep or None
+        What the controller did about the scenario's obstacles (`auvctl.obstacles`); None:
+        no obstacles.
     """
 
     tau: Array
@@ -209,6 +215,7 @@ class ControlStep:
     tau_clipped: Array | None = None
     thrust: Array | None = None
     thrust_clipped: Array | None = None
+    obstacles: ObstacleStep | None = None
 
 
 #: largest overshoot of the input bounds (``|tau| <= tau_max``, or the thrusters'), as a

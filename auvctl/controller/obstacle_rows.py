@@ -193,6 +193,15 @@ class ObstacleQP(DenseQP):
         self._lo = np.full(m + K * N + K, NO_LOWER)
         self._m_two = m
 
+    def block_state(self, tol: float = 1e-6) -> tuple[Array, Array]:
+        """Of the last solution: per slot, the number of its rows that hold with equality
+        (within ``tol`` m, the slack included) and its slack (m); (K,) each."""
+        K, N, n, m = self.block.K, self.block.N, self.n_plain, self._m_two
+        z = np.asarray(self.solution, dtype=float)
+        A, up = self._A[m:m + K * N], self._up[m:m + K * N]
+        tight = (A @ z >= up - tol) & np.any(A[:, :n] != 0.0, axis=1)
+        return tight.reshape(K, N).sum(axis=1), np.maximum(z[n:], 0.0)
+
     def slack(self) -> Array:
         """The slacks of the last solution (K,), m."""
         return np.asarray(self.solution, dtype=float)[self.n_plain:]

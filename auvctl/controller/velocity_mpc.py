@@ -62,6 +62,7 @@ from auvctl.controller.lpv import (
 )
 from auvctl.controller.solvers import FORMULATIONS
 from auvctl.kinematics import Array
+from auvctl.obstacles import ObstacleStep
 from auvctl.reference import Reference
 from auvctl.vehicle import Vehicle
 
@@ -796,7 +797,17 @@ class VelocityFormMPC:
             out.thrust, out.thrust_clipped = applied.tau, applied.clipped
             out.tau, out.tau_clipped = self.allocation @ applied.tau, \
                 self.allocation @ applied.clipped
+        if self.options.obstacles is not None:
+            out.obstacles = self._obstacle_step(pair, y_d)
         return out
+
+    def _obstacle_step(self, pair: PairOutcome, aim: Array) -> ObstacleStep:
+        """The step's `ObstacleStep`: the rows of the QP whose plan was applied."""
+        block = self.options.obstacles
+        qp = self.mpc if pair.mpc_ok or pair.source is None else pair.source
+        active, slack = qp.qp.block_state()
+        return ObstacleStep(block.slots.copy(), active, slack,
+                            np.array(aim[:3], dtype=float))
 
 
 def _overshoot(u: Array, bounds: InputBounds, box: bool) -> str:
