@@ -165,7 +165,9 @@ class ObstacleStep:
         The position the governor aimed at, m (NED): ``y^d``'s, or the look-ahead point
         round an obstacle in the way.
     stuck : bool
-        The vehicle is slow against an obstacle's rows while its error grows.
+        The vehicle is slow against an obstacle's rows while its error does not shrink.
+    reason : str
+        Why it is stuck (``""``: it is not).
     """
 
     slots: Array
@@ -173,6 +175,7 @@ class ObstacleStep:
     slack: Array
     aim: Array
     stuck: bool = False
+    reason: str = ""
 
 
 def obstacles_from(records: Sequence[ObstacleSettings]) -> list[Obstacle]:

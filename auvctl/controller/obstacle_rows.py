@@ -197,7 +197,9 @@ class ObstacleQP(DenseQP):
         """Of the last solution: per slot, the number of its rows that hold with equality
         (within ``tol`` m, the slack included) and its slack (m); (K,) each."""
         K, N, n, m = self.block.K, self.block.N, self.n_plain, self._m_two
-        z = np.asarray(self.solution, dtype=float)
+        z = np.asarray(self.solution, dtype=float) if m >= 0 else np.zeros(0)
+        if z.shape != (n + K,):  # no answer (a failed solve): nothing known
+            return np.zeros(K, dtype=np.int64), np.zeros(K)
         A, up = self._A[m:m + K * N], self._up[m:m + K * N]
         tight = (A @ z >= up - tol) & np.any(A[:, :n] != 0.0, axis=1)
         return tight.reshape(K, N).sum(axis=1), np.maximum(z[n:], 0.0)

@@ -53,6 +53,7 @@ from auvctl.controller.formulation import (
     StepData,
     solve_args,
 )
+from auvctl.controller.lookahead import LookAhead, StuckMonitor
 from auvctl.controller.lpv import (
     StageSchedule,
     ad_message,
@@ -433,6 +434,7 @@ class VelocityFormMPC:
             obstacles=options.obstacles))
         self._init_kernels(options)
         self.memory = PlanMemory(Nu, self._Bnu.shape[1])
+        self._init_avoidance(options.obstacles)
         self.r_prev: Array | None = None
         self._last_reachable = False
         # the plan the next step's "predicted" schedule is built along (None: frozen)
@@ -715,6 +717,8 @@ class VelocityFormMPC:
         pass, each pass re-scheduled along the last one's plan (none after a pass whose
         plan failed its checks)."""
         y_goal, stage_refs = self.horizon_references(k) if self.options.preview else (y_d, None)
+        if self.lookahead is not None:
+            y_goal = self._aimed(k, data.x, y_goal)
         schedule = self.stage_schedule(data.model, data.x, data.x_prev)
         passes = int(self.options.scheduling_iterations) if schedule is not None else 1
         pair = self._solve_pair(data, y_goal, use_Q2, stage_refs, schedule)
@@ -798,16 +802,43 @@ class VelocityFormMPC:
             out.tau, out.tau_clipped = self.allocation @ applied.tau, \
                 self.allocation @ applied.clipped
         if self.options.obstacles is not None:
-            out.obstacles = self._obstacle_step(pair, y_d)
+            out.obstacles = self._obstacle_step(pair, x, y_d)
         return out
 
-    def _obstacle_step(self, pair: PairOutcome, aim: Array) -> ObstacleStep:
-        """The step's `ObstacleStep`: the rows of the QP whose plan was applied."""
+    def _init_avoidance(self, rows: ObstacleRows | None) -> None:
+        """The governor's look-ahead round obstacles and the stuck monitor (None: none)."""
+        self.lookahead = None if rows is None else LookAhead(rows.obstacles, rows.grow,
+                                                             horizon_steps=self.N)
+        self.stuck = None if rows is None else StuckMonitor(self.Ts)
+        self._aim = np.full(3, np.nan)
+
+    def _aimed(self, k: int, x: Array, y_goal: Array) -> Array:
+        """The governor's target at step ``k`` with its position moved round an obstacle
+        in the way (`LookAhead.aim`; ``y^d``'s future from the reference)."""
+        rows = self.options.obstacles
+        self.lookahead.obstacles = rows.obstacles  # a replaced set is followed
+        lead = self.N if self.options.preview else 0  # the goal is y^d(k + lead)
+
+        def future(j: int) -> tuple[float, Array]:
+            return rows.t + (j + lead) * self.Ts, self.reference.at_step(k + lead + j)[:3]
+
+        out = np.array(y_goal, dtype=float)
+        out[:3] = self._aim = self.lookahead.aim(rows.t + lead * self.Ts, x[:3],
+                                                 y_goal[:3], future)
+        return out
+
+    def _obstacle_step(self, pair: PairOutcome, x: Array, y_d: Array) -> ObstacleStep:
+        """The step's `ObstacleStep`: the rows of the QP whose plan was applied, and the
+        stuck monitor's verdict."""
         block = self.options.obstacles
         qp = self.mpc if pair.mpc_ok or pair.source is None else pair.source
         active, slack = qp.qp.block_state()
-        return ObstacleStep(block.slots.copy(), active, slack,
-                            np.array(aim[:3], dtype=float))
+        against = [int(i) for i, a, s in zip(block.slots, active, slack, strict=True)
+                   if i >= 0 and (a > 0 or s > OBSTACLE_WITNESS_TOL)]
+        stuck = self.stuck.update(float(np.linalg.norm(x[6:9])),
+                                  float(np.linalg.norm(y_d[:3] - x[:3])), against)
+        return ObstacleStep(block.slots.copy(), active, slack, self._aim.copy(), stuck,
+                            self.stuck.reason)
 
 
 def _overshoot(u: Array, bounds: InputBounds, box: bool) -> str:

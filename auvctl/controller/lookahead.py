@@ -1,0 +1,296 @@
+"""The governor's aim round obstacles, and the "stuck" status (docs/obstacles.md#aim).
+
+The governor (20) keeps its reachable reference ``r`` outside every inflated obstacle (its
+rows), but a target ``y^d`` straight behind an obstacle pulls ``r`` onto the obstacle's
+face, where the tangent plane of the rows holds it: the vehicle stalls before it slides
+round. `LookAhead` gives the governor another target while an obstacle is in the way: a
+point along the tangent from the vehicle to the obstacle's *detour circle* (the inflated
+obstacle grown by ``clearance``), on a passing side chosen once per encounter, as far
+from the vehicle as ``y^d`` is (at least ``min_distance``), so the vehicle keeps its pace
+round the obstacle and aims at ``y^d`` again once the line of sight is clear.
+
+`StuckMonitor` says when the vehicle is slow against an obstacle's rows while its
+distance to ``y^d`` does not shrink (a dead end, a blocked corridor): the controller keeps
+it at the margin and the run goes on; the status is logged.
+
+Pure numpy: the controller's core without the solver stack.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from auvctl.kinematics import Array
+from auvctl.obstacles import Obstacle
+
+#: how much farther than the rows' inflated surface the detour circle lies, m
+DETOUR_CLEARANCE = 0.3
+#: the aim lies at least this far from the vehicle, m (it does not stop at a face)
+MIN_AIM_DISTANCE = 0.5
+#: the aim's lead round an obstacle, in horizons of the reference's own progress
+PACE = 1.0
+#: while y^d crosses an obstacle: the detour's length over the straight line to its
+#: exit (a half circle's is pi/2), the aim's lead per unit of speed (s: the closed loop
+#: moves about 0.8 m/s per m of lead) and the least lead, m
+DETOUR_FACTOR = 1.3
+AIM_LAG = 1.25
+MIN_PACE = 0.15
+#: how far ahead (steps) and in what strides the reference is searched for a position
+#: clear of the obstacles while ``y^d`` lies inside one
+GOAL_LOOKAHEAD = 1200
+GOAL_STRIDE = 5
+#: steps of the reference beyond its exit from an obstacle that the goal is taken at
+GOAL_BEYOND = 20
+#: an obstacle seen moving across the line of sight faster than this (m/s) is passed
+#: behind (on the side it comes from), whatever the geometry says
+CROSSING_SPEED = 0.02
+#: how many obstacles in a row may deflect the aim (each detour's line is checked again)
+MAX_DETOURS = 3
+
+
+def _unit(v: Array) -> Array | None:
+    n = float(np.linalg.norm(v))
+    return None if n < 1e-9 else v / n
+
+
+class LookAhead:
+    """The governor's target position with obstacles in the way.
+
+    Parameters
+    ----------
+    obstacles : sequence of Obstacle
+        Read at every call (a list replaced in place is followed).
+    grow : float
+        ``hull_radius + margin``, m: the rows' inflation.
+    clearance : float
+        m, the detour circle's extra radius beyond the rows' inflated surface.
+    min_distance : float
+        m, the least distance of the aim from the vehicle.
+    horizon_steps : int
+        The prediction horizon ``N``: the aim leads the vehicle by at most
+        ``min_distance`` plus what the reference covers in ``N`` steps.
+    """
+
+    def __init__(self, obstacles: Sequence[Obstacle], grow: float,
+                 clearance: float = DETOUR_CLEARANCE,
+                 min_distance: float = MIN_AIM_DISTANCE, horizon_steps: int = 20):
+        self.obstacles = obstacles
+        self.grow, self.clearance, self.min_distance = float(grow), float(clearance), \
+            float(min_distance)
+        self.horizon_steps = int(horizon_steps)
+        #: the passing side per obstacle (its index) of the encounter under way: a unit
+        #: vector normal to the line of sight to the obstacle, kept until it is left
+        self.sides: dict[int, Array] = {}
+
+    def radius(self, o: Obstacle) -> float:
+        """The detour circle's radius for ``o``, m."""
+        return o.radius + self.grow + self.clearance
+
+    def aim(self, t: float, p: Array, goal: Array,
+            future: Callable[[int], tuple[float, Array]] | None = None) -> Array:
+        """The governor's target position (3,), m.
+
+        The goal is ``y^d``'s position, or while it lies inside an obstacle's detour
+        circle the first of its future positions that does not (``future``). On the line
+        to it, the first obstacle in the way deflects the aim along the tangent to its
+        detour circle on the encounter's side (and so on for the next, up to
+        `MAX_DETOURS`). The aim lies no farther from the vehicle than ``y^d`` does (at
+        least ``min_distance``): the reference's pace.
+
+        Parameters
+        ----------
+        t : float
+            s, the step's time (moving obstacles are taken where they are at ``t``).
+        p, goal : (3,) arrays
+            The vehicle's position and ``y^d``'s, m (NED).
+        future : callable, optional
+            ``future(j)`` gives ``(t_j, y^d(t_j)[:3])`` for ``j = 1, 2, ...`` (time s,
+            position m); None: ``y^d`` is the goal even inside an obstacle.
+        """
+        p = np.asarray(p, dtype=float)
+        goal = np.asarray(goal, dtype=float)
+        target, t_clear = self._clear_goal(t, goal, future)
+        blocking: set[int] = set()
+        for _ in range(MAX_DETOURS):
+            hit = self._first_in_the_way(t, p, target)
+            if hit is None:
+                break
+            blocking.add(hit)
+            target = self._detour(t, p, target, hit)
+        self._end_encounters(t, p, blocking)
+        if not blocking and target is goal:
+            return goal.copy()
+        # the reference's pace: a little more than y^d covers in a horizon (at least
+        # min_distance), so that the detour's longer way keeps up without running ahead
+        step = 0.0 if future is None else float(np.linalg.norm(future(1)[1] - goal))
+        pace = max(self.min_distance, PACE * step * self.horizon_steps)
+        if t_clear > t:  # y^d is inside an obstacle: reach its exit when y^d does
+            need = DETOUR_FACTOR * float(np.linalg.norm(target - p)) / (t_clear - t)
+            pace = float(np.clip(AIM_LAG * need, MIN_PACE, pace))
+        d = target - p
+        n = float(np.linalg.norm(d))
+        return target if n <= pace else p + d * (pace / n)
+
+    def _inside(self, t: float, q: Array) -> bool:
+        """Whether ``q`` (m) lies inside a detour circle at time ``t`` (s)."""
+        return any(o.in_depth(q[2], t, self.grow)
+                   and float(np.linalg.norm(o.offset(q, t))) < self.radius(o)
+                   for o in self.obstacles)
+
+    def _clear_goal(self, t: float, goal: Array,
+                    future: Callable[[int], tuple[float, Array]] | None
+                    ) -> tuple[Array, float]:
+        """``goal``, or the first future reference position clear of every detour circle
+        (looked for up to `GOAL_LOOKAHEAD` steps ahead, in strides of `GOAL_STRIDE`), a
+        little beyond it; and the time (s) y^d gets clear (``t``: it is)."""
+        if future is None or not self._inside(t, goal):
+            return goal, t
+        for j in range(GOAL_STRIDE, GOAL_LOOKAHEAD + 1, GOAL_STRIDE):
+            tj, q = future(j)
+            if not self._inside(tj, np.asarray(q, dtype=float)):
+                # a little beyond the exit, so the vehicle does not stop at it
+                tb, q2 = future(j + GOAL_BEYOND)
+                if self._inside(tb, np.asarray(q2, dtype=float)):
+                    return np.array(q, dtype=float), tj
+                return np.array(q2, dtype=float), tb
+        return goal, t
+
+    def _first_in_the_way(self, t: float, p: Array, g: Array) -> int | None:
+        """The obstacle whose detour circle the segment ``p -> g`` enters first."""
+        best, first = None, np.inf
+        for i, o in enumerate(self.obstacles):
+            if not (o.in_depth(p[2], t, self.grow) or o.in_depth(g[2], t, self.grow)):
+                continue
+            d, e = o.offset(p, t), o.offset(g, t) - o.offset(p, t)  # from the centre
+            # |d + lam e| = R: the segment's entry into the circle of the detour's inner
+            # half (0: it starts inside and heads no farther out)
+            R, ee, de = self.radius(o) - 0.5 * self.clearance, float(e @ e), float(d @ e)
+            disc = de * de - ee * (float(d @ d) - R * R)
+            if float(d @ d) < R * R:
+                if de >= 0.0:
+                    continue
+                lam = 0.0
+            elif ee < 1e-12 or disc <= 0.0:
+                continue
+            else:
+                lam = (-de - np.sqrt(disc)) / ee
+                if not 0.0 <= lam <= 1.0:
+                    continue
+            if lam < first:
+                best, first = i, lam
+        return best
+
+    def _detour(self, t: float, p: Array, g: Array, i: int) -> Array:
+        """The aim round obstacle ``i``: along the tangent on the encounter's side."""
+        o = self.obstacles[i]
+        d = -o.offset(p, t)  # from the vehicle to the centre
+        u = _unit(d)
+        if u is None:  # on the centre (axis): straight away from it is as good as any
+            u = np.array([1.0, 0.0, 0.0])
+        side = self._side(i, o, u, g - p)
+        D, R = float(np.linalg.norm(d)), self.radius(o)
+        if D > R:
+            a = np.arcsin(R / D)
+            tangent = np.cos(a) * u + np.sin(a) * side
+        else:  # within the detour circle: round it, and out
+            tangent = _unit(side - (R - D) / R * u)
+        out = p + max(float(np.linalg.norm(g - p)), self.min_distance) * tangent
+        if o.shape == "cylinder":  # round a vertical pillar: horizontally, at y^d's depth
+            out[2] = g[2]
+        return out
+
+    def _side(self, i: int, o: Obstacle, u: Array, e: Array) -> Array:
+        """The encounter's passing side (unit, normal to ``u``); chosen at its start."""
+        if o.shape == "cylinder":
+            e = np.array([e[0], e[1], 0.0])
+        kept = self.sides.get(i)
+        if kept is not None:
+            s = _unit(kept - (kept @ u) * u)
+            if s is not None:
+                self.sides[i] = s
+                return s
+        s = self._choose_side(o, u, e)
+        self.sides[i] = s
+        return s
+
+    @staticmethod
+    def _choose_side(o: Obstacle, u: Array, e: Array) -> Array:
+        """Behind a crossing obstacle; else away from the centre's offset from the line
+        of sight to the goal; head on, to starboard of it (a fixed rule)."""
+        v = o.velocity.copy()
+        if o.shape == "cylinder":
+            v[2] = 0.0
+        v_perp = v - (v @ u) * u
+        if np.linalg.norm(v_perp) > CROSSING_SPEED:
+            return -v_perp / np.linalg.norm(v_perp)
+        eh = _unit(e)
+        if eh is not None:
+            # the centre's offset from the line p -> goal, as seen from the vehicle
+            off = u - (u @ eh) * eh
+            s = _unit(-(off - (off @ u) * u))
+            if s is not None and np.linalg.norm(off) > 1e-3:
+                return s
+        # head on: starboard of the line of sight in the horizontal plane (NED: z down)
+        s = _unit(np.cross(np.array([0.0, 0.0, 1.0]), u))
+        return s if s is not None else np.array([0.0, 1.0, 0.0])
+
+    def _end_encounters(self, t: float, p: Array, blocking: set[int]) -> None:
+        """Forget the side of an obstacle no longer in the way once the vehicle is clear
+        of its detour circle by a circle's radius (the encounter is over)."""
+        for i in list(self.sides):
+            if i >= len(self.obstacles):  # the set was replaced
+                del self.sides[i]
+            elif i not in blocking and float(np.linalg.norm(
+                    self.obstacles[i].offset(p, t))) > 2.0 * self.radius(self.obstacles[i]):
+                del self.sides[i]
+
+
+class StuckMonitor:
+    """Whether the vehicle is stuck: slow, against an obstacle's rows, and for
+    ``window`` seconds no nearer ``y^d``.
+
+    Parameters
+    ----------
+    Ts : float
+        s
+    window : float
+        s, how long the conditions must hold.
+    speed : float
+        m/s, "slow": the vehicle's speed below it.
+    progress : float
+        m, the error must have shrunk by at least this over the window to count as
+        progress.
+    """
+
+    def __init__(self, Ts: float, window: float = 10.0, speed: float = 0.05,
+                 progress: float = 0.1):
+        self.n = max(1, round(window / Ts))
+        self.speed, self.progress = float(speed), float(progress)
+        self.window = float(window)
+        self._errors: deque[float] = deque(maxlen=self.n + 1)
+        self._slow = 0
+        self.stuck = False
+        self.reason = ""
+
+    def update(self, speed: float, error: float, against: Sequence[int]) -> bool:
+        """One step: the vehicle's speed (m/s), its distance to ``y^d`` (m) and the
+        obstacles (indices) whose rows hold in the plan; returns the status."""
+        self._errors.append(float(error))
+        slow = speed < self.speed and len(against) > 0
+        self._slow = self._slow + 1 if slow else 0
+        if self._slow >= self.n and len(self._errors) > self.n:
+            gain = self._errors[0] - self._errors[-1]
+            if gain < self.progress:
+                if not self.stuck:
+                    names = ", ".join(f"obstacles[{i}]" for i in against)
+                    self.reason = (f"slow ({speed:.3f} m/s) against {names} while the "
+                                   f"error went from {self._errors[0]:.2f} m to "
+                                   f"{self._errors[-1]:.2f} m in {self.window:g} s")
+                self.stuck = True
+                return True
+        if self.stuck and (not slow or self._errors[0] - self._errors[-1] >= self.progress):
+            self.stuck, self.reason = False, ""
+        return self.stuck
