@@ -84,6 +84,9 @@ class LookAhead:
         #: the passing side per obstacle (its index) of the encounter under way: a unit
         #: vector normal to the line of sight to the obstacle, kept until it is left
         self.sides: dict[int, Array] = {}
+        #: the clear goal while y^d crosses an obstacle: (its time, its position, the
+        #: time y^d gets clear), kept while it stays clear
+        self._exit: tuple[float, Array, float] | None = None
 
     def radius(self, o: Obstacle) -> float:
         """The detour circle's radius for ``o``, m."""
@@ -147,14 +150,20 @@ class LookAhead:
         (looked for up to `GOAL_LOOKAHEAD` steps ahead, in strides of `GOAL_STRIDE`), a
         little beyond it; and the time (s) y^d gets clear (``t``: it is)."""
         if future is None or not self._inside(t, goal):
+            self._exit = None
             return goal, t
+        if self._exit is not None and self._exit[0] > t:  # the last step's, if still clear
+            tb, q, tj = self._exit
+            if not self._inside(tb, q):
+                return q.copy(), tj
         for j in range(GOAL_STRIDE, GOAL_LOOKAHEAD + 1, GOAL_STRIDE):
             tj, q = future(j)
             if not self._inside(tj, np.asarray(q, dtype=float)):
                 # a little beyond the exit, so the vehicle does not stop at it
                 tb, q2 = future(j + GOAL_BEYOND)
                 if self._inside(tb, np.asarray(q2, dtype=float)):
-                    return np.array(q, dtype=float), tj
+                    tb, q2 = tj, q
+                self._exit = (tb, np.array(q2, dtype=float), tb)
                 return np.array(q2, dtype=float), tb
         return goal, t
 

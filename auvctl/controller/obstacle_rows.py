@@ -88,43 +88,82 @@ class ObstacleRows:
         u = (u / pred.tau_scale[None, :]).ravel()
         return (X + (pred.Gx @ u).reshape(self.N, 12))[:, :3]
 
+    def _arrays(self) -> tuple[Array, Array, Array, Array, Array]:
+        """The obstacles as arrays (M = their number): centres at ``t = 0`` and
+        velocities (M, 3), radii (M,), cylinder flags (M,), depth spans (M, 2); rebuilt
+        when the set changes."""
+        key = tuple(map(id, self.obstacles))
+        if key != getattr(self, "_key", None):
+            obs = self.obstacles
+            self._arr = (np.array([o.center for o in obs]).reshape(-1, 3),
+                         np.array([o.velocity for o in obs]).reshape(-1, 3),
+                         np.array([o.radius for o in obs]),
+                         np.array([o.shape == "cylinder" for o in obs], dtype=bool),
+                         np.array([o.z_range for o in obs]).reshape(-1, 2))
+            self._key = key
+        return self._arr
+
     def geometry(self, pred: CondensedPrediction) -> tuple[Array, Array, Array]:
         """The step's normals (K, N, 3), right-hand sides ``n^T c + rho + grow`` (K, N), m,
         and active stages (K, N), bool; computed once per step (`begin_step`) and shared
-        by its QPs (so the MPC's trial plan is a witness for the governor's rows)."""
+        by its QPs (so the MPC's trial plan is a witness for the governor's rows).
+
+        All obstacles at once (`Obstacle.offset`, `Obstacle.in_depth` as array
+        arithmetic): the obstacles in reach by the least distance of their inflated surface
+        from the vehicle's position over the horizon, the nearest ``K`` of them in order.
+        """
         if self._cached is not None and self._cached[0] == self._token and self._token:
             return self._cached[1]
         N, K = self.N, self.K
-        pts = self.linearisation_points(pred)
-        here = pred.X_free[0, :3] - pred.DX_free[0, :3]  # x(k)'s position
-        times = self.t + self.Ts * np.arange(1, N + 1)
         normals, rhs = np.zeros((K, N, 3)), np.ones((K, N))
         active = np.zeros((K, N), dtype=bool)
-        gaps = []
-        for i, o in enumerate(self.obstacles):
-            gap = float(np.min(np.linalg.norm(o.offset(here, times), axis=-1)))
-            gap -= o.radius + self.grow
-            if gap <= self.reach:
-                gaps.append((gap, i))
         self.slots[:] = -1
-        for slot, (_, i) in enumerate(sorted(gaps)[:K]):
-            o = self.obstacles[i]
-            self.slots[slot] = i
-            d = o.offset(pts, times)
-            norm = np.linalg.norm(d, axis=-1)
-            # a point on the centre (line): the normal toward the vehicle's position
-            fallback = o.offset(here, times)
-            fb_norm = np.linalg.norm(fallback, axis=-1)
-            small = norm < 1e-9
-            d[small] = np.where(fb_norm[small, None] > 1e-9, fallback[small],
-                                np.array([1.0, 0.0, 0.0]))
-            n = d / np.linalg.norm(d, axis=-1, keepdims=True)
-            normals[slot] = n
-            rhs[slot] = np.einsum("jc,jc->j", n, o.center_at(times)) + o.radius + self.grow
-            active[slot] = o.in_depth(pts[:, 2], times, self.grow)
+        c0, vel, radius, cyl, zr = self._arrays()
+        if len(radius):
+            times = self.t + self.Ts * np.arange(1, N + 1)
+            centres = c0[:, None, :] + times[None, :, None] * vel[:, None, :]  # (M, N, 3)
+            horizontal = np.where(cyl, 0.0, 1.0)[:, None]  # a cylinder's offsets: no z
+            here = pred.X_free[0, :3] - pred.DX_free[0, :3]  # x(k)'s position
+            d_here = here[None, None, :] - centres
+            d_here[..., 2] *= horizontal
+            gap = np.linalg.norm(d_here, axis=-1).min(axis=1) - radius - self.grow
+            near = np.flatnonzero(gap <= self.reach)
+            chosen = near[np.argsort(gap[near], kind="stable")][:K]
+            if len(chosen):
+                pts = self.linearisation_points(pred)
+                self._fill(chosen, pts, times, centres, d_here, radius, cyl, zr, vel,
+                           normals, rhs, active)
         out = (normals, rhs, active)
         self._cached = (self._token, out)
         return out
+
+    def _fill(self, chosen: Array, pts: Array, times: Array, centres: Array,
+              d_here: Array, radius: Array, cyl: Array, zr: Array, vel: Array,
+              normals: Array, rhs: Array, active: Array) -> None:
+        """`geometry`'s rows of the ``chosen`` obstacles (indices), into its outputs."""
+        n_c = len(chosen)
+        self.slots[:n_c] = chosen
+        c = centres[chosen]  # (n_c, N, 3)
+        d = pts[None] - c
+        d[cyl[chosen], :, 2] = 0.0
+        norm = np.linalg.norm(d, axis=-1)
+        # a point on the centre (axis): the normal toward the vehicle's position
+        small = norm < 1e-9
+        if small.any():
+            fb = d_here[chosen]
+            fb_small = np.linalg.norm(fb, axis=-1) <= 1e-9
+            fb[fb_small] = [1.0, 0.0, 0.0]
+            d[small] = fb[small]
+            norm = np.linalg.norm(d, axis=-1)
+        n = d / norm[..., None]
+        normals[:n_c] = n
+        rhs[:n_c] = np.einsum("kjc,kjc->kj", n, c) + (radius[chosen] + self.grow)[:, None]
+        # a cylinder's stages within its depth span grown at both ends (its caps: none)
+        dz = times[None, :] * vel[chosen, 2][:, None]
+        z = pts[None, :, 2]
+        inside = ((z >= zr[chosen, 0][:, None] + dz - self.grow)
+                  & (z <= zr[chosen, 1][:, None] + dz + self.grow))
+        active[:n_c] = np.where(cyl[chosen][:, None], inside, True)
 
     def rows(self, pred: CondensedPrediction) -> tuple[Array, Array]:
         """The block's rows in the plain decision vector ``u`` and their upper bounds:
