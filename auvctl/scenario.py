@@ -186,10 +186,6 @@ class Scenario(StrictModel):
     def _obstacles_clear_of_the_poses(self) -> Scenario:
         if not self.obstacles:
             return self
-        if self.solver.formulation != "condensed":
-            raise KeyedValueError("solver.formulation", 'obstacles are carried by the '
-                                  'condensed QPs so far: formulation = "condensed" (or '
-                                  'preset = "fast")')
         if self.controller.type != "velocity":
             raise KeyedValueError("controller.type", 'obstacles are avoided by the '
                                   'proposed controller only (type = "velocity")')

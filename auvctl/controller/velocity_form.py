@@ -28,8 +28,10 @@ from auvctl.controller.solve import set_parameter
 from auvctl.kinematics import Array
 
 if TYPE_CHECKING:
+    from auvctl.controller.condensed import CondensedPrediction
     from auvctl.controller.fast_kernel import ControllerKernels
     from auvctl.controller.formulation import QPSpec
+    from auvctl.controller.obstacle_rows import ObstacleRows
 
 
 class VelocityFormPrediction:
@@ -241,6 +243,7 @@ class VelocityFormPrediction:
         if self.BT is not None:
             set_parameter(self.BT, (model.Bnu * self.tau_scale[None, :]).T)
         set_parameter(self.dx1_free, free)
+        self.eta_ref = np.asarray(eta_ref, dtype=float)
         set_parameter(self.e_k, x[:6] - eta_ref)
         set_parameter(self.theta_ref, float(eta_ref[4]))
         set_parameter(self.uvw_k, x[6:9])
@@ -260,6 +263,123 @@ class VelocityFormPrediction:
         out = np.zeros((self.N, 6))
         out[: self.Nu] = self.dnu.value
         return out
+
+    def position_map(self) -> Array:
+        """``S`` (3N, 6 Nu + 6): the stages' positions ``p(k+j|k) - eta_ref[:3]``,
+        ``j = 1..N``, flattened stage-major, are ``S [e_vec; line_step]`` (the variables
+        up to ``N_u``, then the line)."""
+        N, Nu = self.N, self.Nu
+        S = np.zeros((N, 3, 6 * Nu + 6))
+        c = np.arange(3)
+        for j in range(N):  # stage k+j+1
+            if j < Nu:
+                S[j, c, 6 * j + c] = 1.0
+            else:
+                S[j, c, 6 * (Nu - 1) + c] = 1.0
+                S[j, c, 6 * Nu + c] = j + 1 - Nu
+        return S.reshape(3 * N, -1)
+
+    def predicted_positions(self) -> Array:
+        """Predicted positions ``p(k+j|k)``, ``j = 1..N``, (N, 3), m, of the solution."""
+        z = np.concatenate((np.asarray(self.e_vec.value, dtype=float),
+                            np.asarray(self.line_step.value, dtype=float)))
+        return (self.position_map() @ z).reshape(self.N, 3) + self.eta_ref[None, :3]
+
+
+class SparseObstacleBlock:
+    """The obstacles' rows of one stage-wise problem (docs/obstacles.md#rows): per slot
+    ``i`` (``K = max_in_reach``) and stage ``j = 1..N``,
+    ``n_ij^T p(k+j|k) >= rhs_ij - s_i``, ``s >= 0``, and the cost
+    ``slack_weight s + slack_quadratic s^2`` per slot.
+
+    The normals and right-hand sides are `ObstacleRows.geometry`'s, the same numbers the
+    condensed QPs take (computed once per step and shared), from the linearisation points
+    of a `CondensedPrediction` of this step's model (only its free response and its
+    position rows are read). They enter as Parameters of fixed size (the normals times
+    the position variables as ``cp.multiply``: DPP), so the problem is compiled once; the
+    positions relative to the problem's offset ``eta_ref`` make the right-hand side
+    ``rhs - n^T eta_ref``. An inactive row has zero normals and the right-hand side
+    -1: ``0 >= -1 - s``, never active.
+
+    The costs: (22)'s sparse cost is the condensed one's (divided by the same largest
+    weight), (20)'s is ``||r - y^d||_P^2`` in both forms, so the slack's terms are the
+    condensed ones as they are and the optimum is the same QP's.
+
+    Parameters
+    ----------
+    block : ObstacleRows
+    pred : VelocityFormPrediction
+        The problem's prediction (its ``e_vec``, ``line_step``).
+    points : CondensedPrediction
+        The prediction the linearisation points are computed from (may be shared by the
+        problems of a formulation).
+    """
+
+    def __init__(self, block: ObstacleRows, pred: VelocityFormPrediction,
+                 points: CondensedPrediction):
+        import scipy.sparse as sp
+
+        K, N = block.K, block.N
+        self.block, self.pred, self.points = block, pred, points
+        #: the slacks, one per slot, m (a plain variable with the row s >= 0: a
+        #: nonnegative attribute would add a reduction the compiled fast path refuses)
+        self.s = cp.Variable(K, name="obstacle_slack")
+        self.normals = cp.Parameter(K * N * 3, name="obstacle_normals")
+        self.rhs = cp.Parameter(K * N, name="obstacle_rhs")  # rhs - n^T eta_ref, m
+        self._S = pred.position_map()
+        tile = sp.csr_array(np.tile(self._S, (K, 1)))  # the positions once per slot
+        sums = sp.csr_array(np.kron(np.eye(K * N), np.ones((1, 3))))
+        per_slot = sp.csr_array(np.kron(np.eye(K), np.ones((N, 1))))
+        z = cp.hstack([pred.e_vec, pred.line_step])
+        lhs = sums @ cp.multiply(self.normals, tile @ z)
+        self.constraints = [lhs >= self.rhs - per_slot @ self.s, self.s >= 0]
+        self.cost = block.weight * cp.sum(self.s) + block.quadratic * cp.sum_squares(self.s)
+        self._n = np.zeros((K, N, 3))
+        self._rhs = np.ones((K, N))
+        self._active = np.zeros((K, N), dtype=bool)
+
+    def update(self, model: LPVModel, x: Array, x_prev: Array,
+               schedule: StageSchedule | None) -> None:
+        """The step's rows into the Parameters, after the problem's prediction was
+        written (its ``eta_ref``): the linearisation points from ``model`` frozen, or
+        from the stage matrices when ``schedule`` is given (as the condensed QPs)."""
+        if schedule is None:
+            self.points.update(model, x, x_prev)
+        else:
+            self.points.update_scheduled(schedule, x, x_prev)
+        normals, rhs, active = self.block.geometry(self.points)
+        n = np.where(active[..., None], normals, 0.0)
+        self._n, self._rhs, self._active = n, rhs, active
+        offset = np.where(active, rhs - n @ self.pred.eta_ref[:3], -1.0)
+        set_parameter(self.normals, n.ravel())
+        set_parameter(self.rhs, offset.ravel())
+
+    def slack(self) -> Array:
+        """The slacks of the last solution (K,), m."""
+        return np.asarray(self.s.value, dtype=float)
+
+    def block_state(self, tol: float = 1e-6) -> tuple[Array, Array]:
+        """Of the last solution: per slot, the number of its rows that hold with equality
+        (within ``tol`` m, the slack included) and its slack (m); (K,) each (as
+        `auvctl.controller.obstacle_rows.ObstacleQP.block_state`)."""
+        p = self.pred.predicted_positions()
+        s = self.slack()
+        tight = (np.einsum("kjc,jc->kj", self._n, p) + s[:, None] <= self._rhs + tol)
+        return (tight & self._active).sum(axis=1), np.maximum(s, 0.0)
+
+
+def _obstacle_block(obstacles: ObstacleRows | None, pred: VelocityFormPrediction,
+                    points: CondensedPrediction | None, Bnu: Array,
+                    scale: Array) -> SparseObstacleBlock | None:
+    """A problem's obstacle block (None without obstacles); ``points`` None: a
+    prediction of its own, scaled by ``scale``."""
+    if obstacles is None:
+        return None
+    if points is None:
+        from auvctl.controller.condensed import CondensedPrediction
+
+        points = CondensedPrediction(pred.N, pred.Nu, Bnu, scale)
+    return SparseObstacleBlock(obstacles, pred, points)
 
 
 def _sqrt_weight(W: Array) -> Array:
@@ -301,7 +421,9 @@ class ReachableReferenceProblem:
     dense = None
 
     def __init__(self, N: int, Nu: int, Bnu: Array, limits: ConstraintSet, P: Array,
-                 eps: float = 1e-8, scheduled: bool = False, variable_b: bool = False):
+                 eps: float = 1e-8, scheduled: bool = False, variable_b: bool = False,
+                 obstacles: ObstacleRows | None = None,
+                 points: CondensedPrediction | None = None):
         self.prediction = pred = VelocityFormPrediction(N, Nu, Bnu, limits, scheduled,
                                                         variable_b)
         self.d = cp.Variable(6, name="r_minus_yd")  # r - y^d(k)
@@ -316,6 +438,12 @@ class ReachableReferenceProblem:
                 cons.append(self.y_d[i] + self.d[i] <= hi[i])
         # ||d||_P^2 + eps ||Delta tau / tau_max||^2 (the increments are already scaled)
         objective = cp.quad_form(self.d, 0.5 * (P + P.T)) + eps * cp.sum_squares(pred.dtau_vec)
+        #: the obstacles' rows and slacks (None: none); ``qp`` is what the controller
+        #: reads of them (``block_state``), as of a condensed QP's ``qp``
+        self.qp = _obstacle_block(obstacles, pred, points, Bnu, limits.inputs.scale)
+        if self.qp is not None:
+            cons += self.qp.constraints
+            objective = objective + self.qp.cost
         self.problem = cp.Problem(cp.Minimize(objective), cons)
         self._y_d = np.zeros(6)
 
@@ -324,6 +452,8 @@ class ReachableReferenceProblem:
         """Write one step's data (model, ``x(k)``, ``x(k-1)``, ``tau(k-1)``, ``y^d(k)``,
         the stage matrices when scheduled)."""
         self.prediction.update(model, x, x_prev, tau_prev, eta_ref=y_d, schedule=schedule)
+        if self.qp is not None:
+            self.qp.update(model, x, x_prev, schedule)
         set_parameter(self.y_d, y_d)
         self._y_d = np.asarray(y_d, dtype=float)
 
@@ -340,6 +470,15 @@ class ReachableReferenceProblem:
 
     def predicted_dnu(self) -> Array:
         return self.prediction.predicted_dnu()
+
+    def predicted_positions(self) -> Array:
+        return self.prediction.predicted_positions()
+
+    def obstacle_slack(self) -> float:
+        """The largest obstacle slack of the solution, m (0 without obstacles)."""
+        if self.qp is None:
+            return 0.0
+        return float(np.max(self.qp.slack(), initial=0.0))
 
     @property
     def variables(self) -> list[cp.Variable]:
@@ -374,7 +513,9 @@ class WorkspaceRecoveryProblem:
     """
 
     def __init__(self, N: int, Nu: int, Bnu: Array, limits: ConstraintSet, P: Array,
-                 weight: float = 1e-4, eps: float = 1e-8, variable_b: bool = False):
+                 weight: float = 1e-4, eps: float = 1e-8, variable_b: bool = False,
+                 obstacles: ObstacleRows | None = None,
+                 points: CondensedPrediction | None = None):
         self.prediction = pred = VelocityFormPrediction(N, Nu, Bnu, limits,
                                                         variable_b=variable_b)
         self.d = cp.Variable(6, name="r_minus_yd")
@@ -390,6 +531,12 @@ class WorkspaceRecoveryProblem:
         Pn = 0.5 * (P + P.T) / float(np.abs(P).max())
         objective = (cp.sum_squares(self.s) + weight * cp.quad_form(self.d, Pn)
                      + eps * cp.sum_squares(pred.dtau_vec))
+        # the obstacles' rows as in (20), their slack's cost as it is: 1e3 per m against
+        # the box excess's 1 per m^2, so keeping clear ranks before reaching the box
+        self.qp = _obstacle_block(obstacles, pred, points, Bnu, limits.inputs.scale)
+        if self.qp is not None:
+            cons += self.qp.constraints
+            objective = objective + self.qp.cost
         self.problem = cp.Problem(cp.Minimize(objective), cons)
         self._y_d = np.zeros(6)
 
@@ -399,6 +546,8 @@ class WorkspaceRecoveryProblem:
     objective = ReachableReferenceProblem.objective
     plan = ReachableReferenceProblem.plan
     predicted_dnu = ReachableReferenceProblem.predicted_dnu
+    predicted_positions = ReachableReferenceProblem.predicted_positions
+    obstacle_slack = ReachableReferenceProblem.obstacle_slack
     variables = ReachableReferenceProblem.variables
 
 
@@ -459,7 +608,9 @@ class VelocityMPCProblem:
 
     def __init__(self, N: int, Nu: int, Bnu: Array, limits: ConstraintSet, Q1: Array,
                  Q2: Array, R: Array, preview: bool = False, scheduled: bool = False,
-                 variable_b: bool = False, allocation: AllocationTerm | None = None):
+                 variable_b: bool = False, allocation: AllocationTerm | None = None,
+                 obstacles: ObstacleRows | None = None,
+                 points: CondensedPrediction | None = None):
         self.prediction = pred = VelocityFormPrediction(N, Nu, Bnu, limits, scheduled,
                                                         variable_b)
         self.N = N
@@ -495,6 +646,11 @@ class VelocityMPCProblem:
         cons = [*pred.constraints, pred.e_N == 0]  # terminal constraint y(k+N|k) = r(k)
         if allocation is not None:
             cons += self._alloc_rows
+        #: the obstacles' rows and slacks (None: none), as in `ReachableReferenceProblem`
+        self.qp = _obstacle_block(obstacles, pred, points, Bnu, limits.inputs.scale)
+        if self.qp is not None:
+            cons += self.qp.constraints
+            cost = cost + self.qp.cost
         self.problem = cp.Problem(cp.Minimize(cost), cons)
 
     def _effort(self, Rbar: Array) -> cp.Expression:
@@ -547,6 +703,8 @@ class VelocityMPCProblem:
             Stage matrices when built ``scheduled``.
         """
         self.prediction.update(model, x, x_prev, tau_prev, eta_ref=r, schedule=schedule)
+        if self.qp is not None:
+            self.qp.update(model, x, x_prev, schedule)
         if self.allocation is not None:
             set_parameter(self.alloc_z_prev, self._alloc_V.T @ np.asarray(tau_prev, float))
         a1, a2 = (0.0, 1.0) if use_Q2 else (1.0, 0.0)
@@ -570,11 +728,10 @@ class VelocityMPCProblem:
                       if len(j) else np.zeros(6))
         self._const = float(np.sum(Qc * c))
 
-    def plan(self) -> Array:
-        return self.prediction.plan()
-
-    def predicted_dnu(self) -> Array:
-        return self.prediction.predicted_dnu()
+    plan = ReachableReferenceProblem.plan
+    predicted_dnu = ReachableReferenceProblem.predicted_dnu
+    predicted_positions = ReachableReferenceProblem.predicted_positions
+    obstacle_slack = ReachableReferenceProblem.obstacle_slack
 
     def objective(self) -> float:
         """The cost (21) of the solution (with preview, against ``y^d(k+j)``; with
@@ -600,14 +757,23 @@ class SparseFormulation:
     def build(cls, spec: QPSpec) -> SparseFormulation:
         """The problems of ``spec`` (the recovery is compiled on its first solve)."""
         w, flags = spec.weights, {"scheduled": spec.scheduled, "variable_b": spec.variable_b}
+        if spec.obstacles is not None:
+            from auvctl.controller.condensed import CondensedPrediction
+
+            # one prediction for the linearisation points of both problems' rows, scaled
+            # as the condensed formulation's shared one
+            flags["obstacles"] = spec.obstacles
+            flags["points"] = CondensedPrediction(spec.N, spec.Nu, spec.Bnu,
+                                                  spec.limits.inputs.scale)
         governor = ReachableReferenceProblem(spec.N, spec.Nu, spec.Bnu, spec.gov_limits, w.P,
                                              **flags)
         mpc = VelocityMPCProblem(spec.N, spec.Nu, spec.Bnu, spec.limits, w.Q1, w.Q2, w.R,
                                  preview=spec.preview, allocation=spec.allocation, **flags)
         recovery = None
         if spec.limits.boxed:
-            recovery = WorkspaceRecoveryProblem(spec.N, spec.Nu, spec.Bnu, spec.gov_limits,
-                                                w.P, variable_b=spec.variable_b)
+            recovery = WorkspaceRecoveryProblem(
+                spec.N, spec.Nu, spec.Bnu, spec.gov_limits, w.P, variable_b=spec.variable_b,
+                obstacles=flags.get("obstacles"), points=flags.get("points"))
         return cls(governor, mpc, recovery)
 
     def use_kernels(self, kernels: ControllerKernels) -> bool:
