@@ -75,8 +75,8 @@ def test_obstacle_keys_are_checked():
     assert "obstacles[0].z_range" in _problem(_with_obstacle(z_range=[3.0, 1.0]))
     assert "obstacles[0].center" in _problem(_with_obstacle(shape="sphere"))
     data = _pillar()
-    del data["solver"]
-    assert "solver.formulation" in _problem(data)
+    del data["solver"]  # the sparse formulation carries the rows too
+    assert scenario_from_dict(data, "test").scenario.solver.formulation == "sparse"
 
 
 def test_a_scenario_without_obstacles_reads_as_before():

@@ -713,20 +713,52 @@ class CondensedMPC(_CondensedBase):
         return self.qp.value(np.asarray(self.qp.solution, dtype=float)) * self.cost_scale
 
 
+class _RecoveryQP(DenseQP):
+    """The recovery's `DenseQP` in ``z = [u; s_box; s_obs]``: with obstacles, the
+    obstacles' block (``K N`` rows, then ``s_obs >= 0``) starts at row ``block_row``;
+    `block_state` and `slack` read it as `ObstacleQP`'s do."""
+
+    def __init__(self, n: int, m_ineq: int, m_eq: int, n_u: int, K: int, N: int,
+                 block_row: int):
+        super().__init__(n, m_ineq, m_eq)
+        self.n_u, self.K, self.N, self.block_row = n_u, K, N, block_row
+
+    def block_state(self, tol: float = 1e-6) -> tuple[Array, Array]:
+        """Per slot, its rows holding with equality (within ``tol`` m) and its slack (m)."""
+        G, h = self.stacked()
+        z = np.asarray(self.solution, dtype=float)
+        rows = slice(self.block_row, self.block_row + self.K * self.N)
+        tight = (G[rows] @ z >= h[rows] - tol) & np.any(G[rows, :self.n_u] != 0.0, axis=1)
+        return tight.reshape(self.K, self.N).sum(axis=1), np.maximum(self.slack(), 0.0)
+
+    def slack(self) -> Array:
+        """The obstacles' slacks of the last solution (K,), m."""
+        return np.asarray(self.solution, dtype=float)[self.n - self.K:]
+
+
 class CondensedWorkspaceRecovery(CondensedGovernor):
     """`auvctl.controller.velocity_form.WorkspaceRecoveryProblem` in condensed form: the
     decision variables are ``u`` and the box excess ``s`` (3, m), ``z = [u; s]``; the cost
-    ``||s||^2 + w ||L^T (r - y^d)||^2 / max(P) + eps ||u||^2``."""
+    ``||s||^2 + w ||L^T (r - y^d)||^2 / max(P) + eps ||u||^2``. With obstacles, their
+    slacks follow (``z = [u; s; s_obs]``) with the rows and costs of the governor's
+    (docs/obstacles.md#rows): 1e3 per m of slack against 1 per m^2 of box excess, so
+    keeping clear ranks before reaching the box."""
 
     def __init__(self, N: int, Nu: int, Bnu: Array, limits: ConstraintSet, P: Array,
-                 weight: float = 1e-4, eps: float = 1e-6):
+                 weight: float = 1e-4, eps: float = 1e-6,
+                 obstacles: ObstacleRows | None = None):
         super().__init__(N, Nu, Bnu, limits, P / float(np.abs(P).max()), eps)
         self.weight = weight
         n = self.qp.n
-        # the shared rows, the box rows with their excess, and s >= 0
+        # the shared rows, the box rows with their excess, and s >= 0; with obstacles
+        # their block and s_obs >= 0
         pairs = self.qp.pairs  # the shared rows keep their order (and their pairs)
-        self.qp = DenseQP(n + 3, self.qp.m_ineq + 3, self.qp.m_eq)
+        K = 0 if obstacles is None else obstacles.K
+        extra = 0 if obstacles is None else K * N + K
+        self.qp = _RecoveryQP(n + 3 + K, self.qp.m_ineq + 3 + extra, self.qp.m_eq, n, K, N,
+                              self.qp.m_ineq + 3)
         self.qp.pairs = pairs
+        self.obstacles = obstacles
 
     def update(self, model: LPVModel, x: Array, x_prev: Array, tau_prev: Array,
                y_d: Array) -> None:
@@ -752,8 +784,32 @@ class CondensedWorkspaceRecovery(CondensedGovernor):
         Hq[n:, n:] = np.eye(3)
         g = np.concatenate((w * (M.T @ c), np.zeros(3)))
         E, e = self._terminal_velocity()
-        self.qp.set(Hq, g, float(w * (c @ c)), np.vstack(G), np.concatenate(h),
-                    np.hstack((E, np.zeros((len(E), 3)))), e)
+        E = np.hstack((E, np.zeros((len(E), 3))))
+        G = np.vstack(G)
+        h = np.concatenate(h)
+        if self.obstacles is not None:
+            G, h, Hq, g, E = self._with_obstacles(G, h, Hq, g, E)
+        self.qp.set(Hq, g, float(w * (c @ c)), G, h, E, e)
+
+    def _with_obstacles(self, G: Array, h: Array, Hq: Array, g: Array,
+                        E: Array) -> tuple[Array, Array, Array, Array, Array]:
+        """The recovery's data with the obstacles' slack columns, rows and costs
+        (`ObstacleQP`'s block, after the box rows)."""
+        block = self.obstacles
+        K, N = block.K, block.N
+        A_obs, up_obs = block.rows(self.pred)
+        m, n = G.shape
+        G2 = np.zeros((m + K * N + K, n + K))
+        G2[:m, :n] = G
+        G2[m:m + K * N, :A_obs.shape[1]] = A_obs
+        G2[m + np.arange(K * N), n + np.repeat(np.arange(K), N)] = -1.0
+        G2[m + K * N:, n:] = -np.eye(K)
+        H2 = np.zeros((n + K, n + K))
+        H2[:n, :n] = Hq
+        H2[n:, n:] = block.quadratic * np.eye(K)
+        g2 = np.concatenate((g, np.full(K, 0.5 * block.weight)))
+        return (G2, np.concatenate((h, up_obs, np.zeros(K))), H2, g2,
+                np.hstack((E, np.zeros((len(E), K)))))
 
 
 @dataclass(frozen=True)
@@ -779,7 +835,8 @@ class CondensedFormulation:
                                        obstacles=spec.obstacles, **eps),
             mpc=CondensedMPC(N, Nu, Bnu, spec.limits, w.Q1, w.Q2, w.R, pred=pred,
                              allocation=spec.allocation, obstacles=spec.obstacles),
-            recovery=(CondensedWorkspaceRecovery(N, Nu, Bnu, spec.gov_limits, w.P)
+            recovery=(CondensedWorkspaceRecovery(N, Nu, Bnu, spec.gov_limits, w.P,
+                                                 obstacles=spec.obstacles)
                       if spec.limits.boxed else None))
 
     def set_input_bounds(self, limits: ConstraintSet, gov_limits: ConstraintSet) -> None:

@@ -286,6 +286,14 @@ class VelocityFormPrediction:
         return (self.position_map() @ z).reshape(self.N, 3) + self.eta_ref[None, :3]
 
 
+#: the L1 weight on an unused slot's slack (its rows never bind, so its slack is 0 at
+#: any positive weight, as in the condensed QPs): with slack_weight there too, the
+#: multipliers of 1e3 on the unused slots' s >= 0 left Clarabel "almost solved" on the
+#: governor near a moving sphere (no iterative refinement); with 0 the complementarity
+#: is degenerate (a third more iterations); 1, of the order of the costs, solves both
+UNUSED_SLOT_WEIGHT = 1.0
+
+
 class SparseObstacleBlock:
     """The obstacles' rows of one stage-wise problem (docs/obstacles.md#rows): per slot
     ``i`` (``K = max_in_reach``) and stage ``j = 1..N``,
@@ -333,7 +341,9 @@ class SparseObstacleBlock:
         z = cp.hstack([pred.e_vec, pred.line_step])
         lhs = sums @ cp.multiply(self.normals, tile @ z)
         self.constraints = [lhs >= self.rhs - per_slot @ self.s, self.s >= 0]
-        self.cost = block.weight * cp.sum(self.s) + block.quadratic * cp.sum_squares(self.s)
+        # the L1 weight per slot a parameter, `UNUSED_SLOT_WEIGHT` on an unused one
+        self.weights = cp.Parameter(K, nonneg=True, name="obstacle_slack_weight")
+        self.cost = self.weights @ self.s + block.quadratic * cp.sum_squares(self.s)
         self._n = np.zeros((K, N, 3))
         self._rhs = np.ones((K, N))
         self._active = np.zeros((K, N), dtype=bool)
@@ -353,6 +363,8 @@ class SparseObstacleBlock:
         offset = np.where(active, rhs - n @ self.pred.eta_ref[:3], -1.0)
         set_parameter(self.normals, n.ravel())
         set_parameter(self.rhs, offset.ravel())
+        set_parameter(self.weights, np.where(self.block.slots >= 0, self.block.weight,
+                                                UNUSED_SLOT_WEIGHT))
 
     def slack(self) -> Array:
         """The slacks of the last solution (K,), m."""
@@ -361,7 +373,10 @@ class SparseObstacleBlock:
     def block_state(self, tol: float = 1e-6) -> tuple[Array, Array]:
         """Of the last solution: per slot, the number of its rows that hold with equality
         (within ``tol`` m, the slack included) and its slack (m); (K,) each (as
-        `auvctl.controller.obstacle_rows.ObstacleQP.block_state`)."""
+        `auvctl.controller.obstacle_rows.ObstacleQP.block_state`); after a failed solve
+        (no solution) no rows and NaN slacks."""
+        if self.s.value is None or self.pred.e_vec.value is None:
+            return np.zeros(self.block.K, dtype=int), np.full(self.block.K, np.nan)
         p = self.pred.predicted_positions()
         s = self.slack()
         tight = (np.einsum("kjc,jc->kj", self._n, p) + s[:, None] <= self._rhs + tol)
