@@ -57,7 +57,7 @@ class QPSpec:
     variable_b: bool = False
     #: the MPC's allocation term of a vehicle with thrusters (None: none)
     allocation: AllocationTerm | None = None
-    #: the obstacles' rows of both QPs (condensed form only so far; None: none)
+    #: the obstacles' rows of both QPs, in every formulation (None: none)
     obstacles: ObstacleRows | None = None
 
 

@@ -302,7 +302,7 @@ class VelocityMPCOptions:
     kernels_after: int = KERNELS_AFTER
     hold_model: Vehicle | None = None
     allocation_weight: float = DEFAULT_ALLOCATION_WEIGHT
-    #: the obstacles' rows (condensed formulation only; None: no obstacles)
+    #: the obstacles' rows of both QPs (None: no obstacles)
     obstacles: ObstacleRows | None = None
 
     def __post_init__(self) -> None:
