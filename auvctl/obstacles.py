@@ -17,13 +17,16 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Annotated, Literal
+from typing import TYPE_CHECKING, Annotated, Literal
 
 import numpy as np
 from pydantic import Field, NonNegativeFloat, PositiveFloat, PositiveInt, model_validator
 
 from auvctl.kinematics import Array
 from auvctl.validation import KeyedValueError, StrictModel, Vec3
+
+if TYPE_CHECKING:
+    from auvctl.scenario import Scenario
 
 #: the default margin between the hull sphere and an obstacle, m
 DEFAULT_MARGIN = 0.3
@@ -246,3 +249,224 @@ def check_obstacle_poses(obstacles: Sequence[ObstacleSettings], start: Array,
 
 def _xyz(p: Array) -> str:
     return "[" + ", ".join(f"{v:g}" for v in np.asarray(p, dtype=float)) + "]"
+
+
+# ---------------------------------------------------------------------------------------
+# Gaps narrower than the vehicle on its path (a warning before a run)
+
+
+#: path points (s) either side of a sampled time that a moving obstacle's gap is held to
+GAP_WINDOW = 10.0
+
+
+@dataclass(frozen=True)
+class _Gap:
+    """Where two solids (or a solid and a box face) come closest, at each of T times.
+
+    The gap is the set of points ``q`` with ``|q_xy - mid_xy| <= rho`` and ``zlo <= q_z
+    <= zhi``: a point (``rho = 0, zlo = zhi``), a vertical segment between two pillars,
+    or a disc between a cut pillar's cap and a horizontal face.
+    """
+
+    width: Array  # (T,) m, surface to surface
+    mid: Array  # (T, 3) m
+    zlo: Array  # (T,) m
+    zhi: Array  # (T,) m
+    rho: Array  # (T,) m
+
+
+def _span(o: Obstacle, t: Array) -> tuple[Array, Array]:
+    """A cylinder's ``[z_top, z_bottom]`` at times ``t`` (every depth: +-inf)."""
+    dz = t * o.velocity[2]
+    return o.z_range[0] + dz, o.z_range[1] + dz
+
+
+def _closest_on(o: Obstacle, p: Array, t: Array) -> Array:
+    """The point of ``o``'s solid nearest ``p`` (T, 3) outside it, at times ``t``."""
+    c = o.center_at(t)
+    d = o.offset(p, t)
+    n = np.linalg.norm(d, axis=-1, keepdims=True)
+    q = c + d * np.minimum(1.0, o.radius / np.where(n > 0, n, 1.0))
+    if o.shape == "cylinder":
+        top, bottom = _span(o, t)
+        q[:, 2] = np.clip(p[:, 2], top, bottom)
+    return q
+
+
+def _pair_gap(a: Obstacle, b: Obstacle, t: Array) -> _Gap:
+    """The gap between obstacles ``a`` and ``b`` at times ``t`` (T,)."""
+    zero = np.zeros(len(t))
+    if a.shape == "cylinder" and b.shape == "cylinder":
+        d = b.offset(a.center_at(t), t)  # horizontal, from b's axis to a's
+        dist = np.linalg.norm(d, axis=-1)
+        u = -d / np.where(dist > 0, dist, 1.0)[:, None]
+        w_h = dist - a.radius - b.radius
+        mid = a.center_at(t) + u * (a.radius + 0.5 * w_h)[:, None]
+        (ta, ba), (tb, bb) = _span(a, t), _span(b, t)
+        zlo, zhi = np.maximum(ta, tb), np.minimum(ba, bb)
+        apart = zlo > zhi  # one above the other: the gap is vertical too
+        width = np.where(apart, np.hypot(np.maximum(w_h, 0.0), zlo - zhi), w_h)
+        zmid = 0.5 * (np.where(apart, zlo, 0.0) + np.where(apart, zhi, 0.0))
+        zlo, zhi = np.where(apart, zmid, zlo), np.where(apart, zmid, zhi)
+        return _Gap(width, mid, zlo, zhi, zero)
+    if a.shape != "sphere":
+        a, b = b, a
+    c = a.center_at(t) + zero[:, None]
+    q = _closest_on(b, c, t)
+    d = q - c
+    dist = np.linalg.norm(d, axis=-1)
+    width = dist - a.radius
+    mid = c + d / np.where(dist > 0, dist, 1.0)[:, None] * (a.radius + 0.5 * width)[:, None]
+    return _Gap(width, mid, mid[:, 2], mid[:, 2], zero)
+
+
+def _face_gap(o: Obstacle, axis: int, bound: float, inward: float, t: Array) -> _Gap | None:
+    """The gap between ``o`` and the workspace face ``x_axis = bound`` (the box on its
+    side ``inward``: +1 above the bound, -1 below) at times ``t``; negative where the
+    obstacle is outside the box or crosses the face; None for a pillar of every depth and
+    a z face (it crosses every one)."""
+    zero = np.zeros(len(t))
+    c = o.center_at(t) + zero[:, None]
+    mid = c.copy()
+    if axis < 2 or o.shape == "sphere":
+        width = inward * (c[:, axis] - bound) - o.radius
+        mid[:, axis] = bound + inward * 0.5 * width
+        if o.shape == "sphere" or axis == 2:
+            return _Gap(width, mid, mid[:, 2], mid[:, 2], zero)
+        top, bottom = _span(o, t)
+        return _Gap(width, mid, top + zero, bottom + zero, zero)
+    top, bottom = _span(o, t)
+    if not (np.all(np.isfinite(top)) and np.all(np.isfinite(bottom))):
+        return None
+    # a cut pillar's cap against a horizontal face: a disc of the pillar's radius
+    width = inward * ((top if inward > 0 else bottom) - bound)
+    mid[:, 2] = bound + inward * 0.5 * width
+    return _Gap(width, mid, mid[:, 2], mid[:, 2], zero + o.radius)
+
+
+def _gap_distance(gap: _Gap, k: int, p: Array) -> Array:
+    """Distance (m) from points ``p`` (P, 3) to the gap at its ``k``-th time."""
+    h = np.linalg.norm(p[:, :2] - gap.mid[k, :2], axis=-1) - gap.rho[k]
+    v = np.maximum(gap.zlo[k] - p[:, 2], p[:, 2] - gap.zhi[k])
+    return np.hypot(np.maximum(h, 0.0), np.maximum(v, 0.0))
+
+
+def _narrowest_near(gap: _Gap, t: Array, points: Array, times: Array, need: float,
+                    moving: bool) -> tuple[int, Array] | None:
+    """The first time index at which the gap is below ``need`` (m) and within ``need`` of
+    a path point (a moving gap: of one within `GAP_WINDOW` s of that time), and where it
+    is (its point nearest the path); None when there is none."""
+    best: tuple[int, Array] | None = None
+    for k in np.flatnonzero((gap.width > 0.0) & (gap.width < need)):
+        near = points if not moving else points[np.abs(times - t[k]) <= GAP_WINDOW]
+        if not len(near):
+            continue
+        d = _gap_distance(gap, k, near)
+        if d.min() <= need:
+            p = near[int(np.argmin(d))]
+            at = gap.mid[k].copy()
+            at[2] = np.clip(p[2], gap.zlo[k], gap.zhi[k])
+            best = (int(k), at)
+            break
+    return best
+
+
+def narrow_gaps(obstacles: Sequence[Obstacle], path_points: Array, times: Array,
+                hull_radius: float, margin: float,
+                workspace: tuple[Array, Array] | None = None) -> list[str]:
+    """The gaps narrower than the vehicle on its path, one line each.
+
+    A gap is where two obstacles' surfaces (or an obstacle's and a face of the workspace
+    box) come closest. It is reported when it is narrower than ``2 (hull_radius +
+    margin)``, the width the inflated hull sphere needs to pass, and lies within that
+    width of some path point. Obstacles that overlap (no gap) are not reported. A pair
+    in which an obstacle moves is checked at every time of ``times`` against the path
+    points within `GAP_WINDOW` s of it; the first such time is reported.
+
+    Parameters
+    ----------
+    obstacles : sequence of Obstacle
+    path_points : (T, 3) array
+        The reference path (and the start), m, NED.
+    times : (T,) array
+        When the reference is at each point, s.
+    hull_radius, margin : float
+        m
+    workspace : ((3,), (3,)) arrays, optional
+        The workspace box's lower and upper bounds (``-inf``/``inf``: none on an axis).
+
+    Returns
+    -------
+    list of str
+        ``"obstacles[0] and obstacles[2]: a gap of 1.8 m at [x, y, z] m, narrower than
+        2 (hull_radius + margin) = 3.4 m: the vehicle cannot pass between them"``.
+    """
+    points = np.asarray(path_points, dtype=float)
+    times = np.asarray(times, dtype=float)
+    need = 2.0 * (hull_radius + margin)
+    fixed = np.zeros(1)
+    faces = [] if workspace is None else [
+        (axis, float(bound), inward) for axis in range(3)
+        for bound, inward in ((workspace[0][axis], 1.0), (workspace[1][axis], -1.0))
+        if math.isfinite(bound)]
+    pairs: list[tuple[str, Obstacle, Obstacle | tuple[int, float, float]]] = []
+    for i, a in enumerate(obstacles):
+        pairs += [(f"obstacles[{i}] and obstacles[{j}]", a, b)
+                  for j, b in enumerate(obstacles) if j > i]
+        pairs += [(f"obstacles[{i}] and the workspace face {'xyz'[f[0]]} = {f[1]:g} m", a, f)
+                  for f in faces]
+    out = []
+    for what, a, b in pairs:
+        moving = a.moving or (isinstance(b, Obstacle) and b.moving)
+        t = times if moving else fixed
+        gap = _pair_gap(a, b, t) if isinstance(b, Obstacle) else _face_gap(a, *b, t)
+        found = None if gap is None else _narrowest_near(gap, t, points, times, need, moving)
+        if found is None:
+            continue
+        k, at = found
+        when = f" at t = {t[k]:g} s" if moving else ""
+        out.append(f"{what}: a gap of {gap.width[k]:.3g} m at {_short_xyz(at)} m{when}, "
+                   f"narrower than 2 (hull_radius + margin) = {need:.3g} m: the vehicle "
+                   "cannot pass between them")
+    return out
+
+
+def _short_xyz(p: Array) -> str:
+    return "[" + ", ".join(f"{round(float(v), 2):g}" for v in p) + "]"
+
+
+def reference_path(s: Scenario) -> tuple[Array, Array]:
+    """The path a scenario's vehicle is asked to follow: its start position at ``t = 0``,
+    then ``y^d(k)``'s position at every control step of the run.
+
+    Returns
+    -------
+    times : (T,) array
+        s
+    points : (T, 3) array
+        m, NED
+    """
+    from auvctl.run import build_reference  # the run's module imports the scenario's
+
+    sim = s.simulation
+    steps = sim.steps + 1
+    points = build_reference(s).sample(steps)[:, :3]
+    start = np.asarray(s.initial.eta[:3], dtype=float)
+    times = np.arange(steps) * sim.Ts
+    return np.append(0.0, times), np.vstack((start, points))
+
+
+def gap_warnings(s: Scenario) -> list[str]:
+    """`narrow_gaps` of a scenario's obstacles on its `reference_path` (and its workspace
+    box's faces); none without obstacles or without the vehicle's ``hull_radius``."""
+    if not s.obstacles:
+        return []
+    from auvctl.vehicle import load_vehicle
+
+    hull = load_vehicle(s.vehicle).spec.hull_radius
+    if hull is None:
+        return []
+    times, points = reference_path(s)
+    box = None if s.workspace is None else s.workspace.bounds()
+    return narrow_gaps(obstacles_from(s.obstacles), points, times, hull,
+                       s.avoidance.margin, box)

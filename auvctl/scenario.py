@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import copy
 import json
+import re
 import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -341,20 +342,46 @@ def parse_override(item: str) -> tuple[list[str], Any]:
     return parts, value
 
 
+#: a key part with list indices, ``obstacles[0]`` or ``center[1]``
+_INDEXED = re.compile(r"^(?P<name>[^\[\]]+)(?P<index>(?:\[\d+\])+)$")
+
+
+def _steps(part: str) -> list[str | int]:
+    """A key part as the names and list indices it steps through: ``obstacles[0]`` as
+    ``["obstacles", 0]``."""
+    m = _INDEXED.match(part)
+    if m is None:
+        return [part]
+    return [m["name"], *(int(i) for i in re.findall(r"\d+", m["index"]))]
+
+
 def apply_overrides(data: dict[str, Any], overrides: Sequence[str]) -> dict[str, Any]:
-    """Apply ``KEY=VALUE`` overrides to raw scenario data (a deep copy is returned)."""
+    """Apply ``KEY=VALUE`` overrides to raw scenario data (a deep copy is returned).
+
+    A key part may index an array (of tables): ``obstacles[0].radius=1.0`` sets the first
+    ``[[obstacles]]`` table's radius, ``obstacles[0].center[1]=2.0`` an entry of its
+    centre; the index must exist."""
     out = copy.deepcopy(data)
     for item in overrides:
         parts, value = parse_override(item)
-        node = out
-        for p in parts[:-1]:
-            nxt = node.get(p)
-            if nxt is None:
-                nxt = node[p] = {}
-            elif not isinstance(nxt, dict):
-                raise InputError("--set", [Problem(".".join(parts), f"{p!r} is not a table")])
-            node = nxt
-        node[parts[-1]] = value
+        steps = [s for p in parts for s in _steps(p)]
+        node: Any = out
+        for i, step in enumerate(steps):
+            last = i == len(steps) - 1
+            if isinstance(step, int):
+                if not isinstance(node, list) or step >= len(node):
+                    size = len(node) if isinstance(node, list) else 0
+                    raise InputError("--set", [Problem(".".join(parts), f"index {step} is "
+                                                       f"past the array's {size} entries")])
+            elif not isinstance(node, dict):
+                raise InputError("--set", [Problem(".".join(parts),
+                                                   f"{steps[i - 1]!r} is not a table")])
+            elif not last and node.get(step) is None:
+                node[step] = [] if isinstance(steps[i + 1], int) else {}
+            if last:
+                node[step] = value
+            else:
+                node = node[step]
     return out
 
 

@@ -101,11 +101,13 @@ def simulate(scenario: ScenarioArg = None, set_: SetOption = None, output: Outpu
 
 def _load_checked(scenario: str | None, overrides: list[str], from_log: Path | None) -> Any:
     """The scenario (or the log's), its solver checked before the run rather than on every
-    step, and its warnings said."""
+    step, and its warnings said (a gap between obstacles narrower than the vehicle too)."""
+    from auvctl.cli.validate import warn_gaps
     from auvctl.controller.factory import check_solver
     from auvctl.log import load_scenario_or_log
 
     loaded = load_scenario_or_log(scenario, overrides, from_log)
     check_solver(loaded.scenario, loaded.origin)
     warn_scenario(loaded)
+    warn_gaps(loaded)
     return loaded

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from rich.markup import escape
@@ -15,6 +15,7 @@ from auvctl.cli.common import (
     out,
     paragraphs,
     user_errors,
+    warn,
     warn_scenario,
     with_fast,
 )
@@ -70,6 +71,17 @@ def _thruster_rows(s: Scenario, vehicle: Vehicle) -> list[tuple[str, str]]:
     return rows
 
 
+def warn_gaps(loaded: Any) -> None:
+    """A warning for each gap between obstacles (or an obstacle and the workspace box)
+    narrower than the vehicle on the reference path (`auvctl.obstacles.gap_warnings`),
+    prefixed with the scenario's source. Only a warning: the run may still find its way
+    round."""
+    from auvctl.obstacles import gap_warnings
+
+    for w in gap_warnings(loaded.scenario):
+        warn(f"{loaded.source}: {w}")
+
+
 def validate(
     scenario: Annotated[
         str, typer.Argument(metavar="SCENARIO", help="Scenario TOML file or shipped name.")
@@ -90,6 +102,7 @@ def validate(
 
         substeps = scenario_substeps(loaded)  # a [plant] may need more than configured
     warn_scenario(loaded)
+    warn_gaps(loaded)
     s = loaded.scenario
     sim = s.simulation
     ws = "none" if s.workspace is None else ", ".join(
