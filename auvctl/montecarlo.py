@@ -37,6 +37,7 @@ import numpy as np
 from auvctl.controller.factory import check_solver
 from auvctl.errors import InputError, Problem
 from auvctl.files import safe_name
+from auvctl.layouts import LAYOUT_KEY, Corridor, PillarLayout, layout_value, parse_layout
 from auvctl.scenario import LoadedScenario, Scenario, load_scenario, parse_override
 from auvctl.study import (
     FAILED,
@@ -96,13 +97,38 @@ ROBUSTNESS_METRICS = (
 #: the metrics of a vehicle with thrusters that follow `ROBUSTNESS_METRICS` (its input's
 #: bounds are the thrusters', `auvctl.metrics.thruster_metrics`)
 THRUSTER_ROBUSTNESS_METRICS = ("violation_thrust", "thrust_saturated")
+#: the obstacle metrics (`auvctl.metrics.summarize` of a run among obstacles) that follow,
+#: each when some run has it: the smallest signed clearance (m), the time inside the
+#: margin (s), the largest slack (m), the time stalled at an obstacle (s), the path's
+#: length beyond the reference's (m)
+OBSTACLE_METRICS = ("min_clearance", "time_in_margin", "max_slack", "stall_time",
+                    "extra_path")
+#: metrics for which smaller is worse (their worst is the smallest)
+SMALLER_IS_WORSE = frozenset({"min_clearance"})
+#: the summary's end status of a run among obstacles, and the value of a run that stalled
+STATUS_METRIC, STUCK = "status", "stuck"
+#: where the summary may say why a run is stuck, the first present
+REASON_METRICS = ("stuck_reason", "status_reason", "reason")
+
+
+def metric_value(metrics: dict[str, Any], name: str) -> Any:
+    """A metric of a run's summary by name: its key, or the one flattened key ending in
+    ``.<name>`` (a metric nested in a group); None when it has neither."""
+    flat = flatten_metrics(metrics)
+    if name in flat:
+        return flat[name]
+    nested = [k for k in flat if k.endswith(f".{name}")]
+    return flat[nested[0]] if len(nested) == 1 else None
 
 
 def robustness_metrics(rows: Sequence[RunRow]) -> tuple[str, ...]:
     """The metrics of `robustness.png` and of the table for these runs: `ROBUSTNESS_METRICS`,
-    and `THRUSTER_ROBUSTNESS_METRICS` when some run has them (a vehicle with thrusters)."""
+    `THRUSTER_ROBUSTNESS_METRICS` when some run has them (a vehicle with thrusters), and
+    those of `OBSTACLE_METRICS` some run has (a scenario with obstacles)."""
     have = any(k in r.metrics for r in rows if r.metrics for k in THRUSTER_ROBUSTNESS_METRICS)
-    return ROBUSTNESS_METRICS + (THRUSTER_ROBUSTNESS_METRICS if have else ())
+    obstacles = tuple(k for k in OBSTACLE_METRICS
+                      if any(is_number(metric_value(r.metrics, k)) for r in rows))
+    return ROBUSTNESS_METRICS + (THRUSTER_ROBUSTNESS_METRICS if have else ()) + obstacles
 
 
 def acceptance_bounds(scenario: Scenario) -> dict[str, float]:
@@ -254,15 +280,36 @@ class _Variant:
     name: str
 
 
-def _check_counts(vary: Sequence[Any], draws: int, seed: int, seeds_vary: bool) -> None:
+def _check_counts(vary: Sequence[Any], draws: int, seed: int, seeds_vary: bool,
+                  layout: bool = False) -> None:
     """The study's sizes: at least one draw, a seed of 0 or more, something drawn."""
     if draws < 1:
         raise InputError("--draws", [Problem("", f"must be at least 1 (got {draws})")])
     if seed < 0:
         raise InputError("--seed", [Problem("", f"must be 0 or more (got {seed})")])
-    if not vary and not seeds_vary:
+    if not vary and not seeds_vary and not layout:
         raise InputError("--vary", [Problem("", "give at least one KEY=LO:HI "
-                                                "(or --seeds-vary)")])
+                                                "(or --seeds-vary, or --layout)")])
+
+
+def _layout(base: LoadedScenario, layout: str | PillarLayout | None,
+            varies: Sequence[Vary]) -> tuple[PillarLayout, Corridor] | None:
+    """The study's layout and its corridor round the scenario's path; none without one.
+    A layout replaces ``[[obstacles]]``: a drawn key inside them would be lost."""
+    if layout is None:
+        return None
+    parsed = parse_layout(layout) if isinstance(layout, str) else layout
+    for v in varies:
+        if v.key == LAYOUT_KEY or v.key.startswith((f"{LAYOUT_KEY}.", f"{LAYOUT_KEY}[")):
+            raise InputError("--vary", [Problem(v.key, "the --layout draws the obstacles: "
+                                                       "their keys cannot be drawn too")])
+    return parsed, Corridor.of(base.scenario)
+
+
+def describe_draws(keys: Sequence[str], layout: str = "") -> str:
+    """The drawn keys as titles say them, the layout (``obstacles``) by its spec."""
+    return ", ".join(f"obstacles ({layout})" if k == LAYOUT_KEY and layout else k
+                     for k in keys)
 
 
 def _varies(base: LoadedScenario, vary: Sequence[str | tuple[str, float, float]],
@@ -381,11 +428,14 @@ class MonteCarloPlan:
         The scenarios' warnings, each once.
     base : Scenario
         The scenario with the overrides and no draw (its name, its acceptance bounds).
+    layout : str
+        The obstacle layout's spec (`PillarLayout.spec`), ``""`` without one.
     """
 
     tasks: list[RunTask]
     warnings: list[str]
     base: Scenario
+    layout: str = ""
 
     @property
     def keys(self) -> list[str]:
@@ -415,6 +465,7 @@ def plan_draws(
     seeds_vary: bool = False,
     compare: Sequence[str] = (),
     overrides: Sequence[str] = (),
+    layout: str | PillarLayout | None = None,
 ) -> MonteCarloPlan:
     """Validate every run of a Monte Carlo study and describe it as a `RunTask`.
 
@@ -439,6 +490,10 @@ def plan_draws(
         keys).
     overrides : sequence of str
         ``KEY=VALUE`` applied to every run first.
+    layout : str or PillarLayout, optional
+        ``pillars:NMIN-NMAX[,radius=LO-HI][,corridor=W]`` (`auvctl.layouts`): each draw's
+        ``[[obstacles]]`` drawn round the scenario's path (with ``overrides``), the key
+        ``obstacles`` set to the drawn array (its TOML text in ``summary.csv``).
 
     Returns
     -------
@@ -456,9 +511,10 @@ def plan_draws(
         runs are planned as rejected (`RunTask.rejected`, status ``"rejected"``) and the
         next raw draw of the stream is added in its place.
     """
-    _check_counts(vary, draws, seed, seeds_vary)
+    _check_counts(vary, draws, seed, seeds_vary, layout is not None)
     base = load_scenario(scenario, overrides)
     varies = _varies(base, vary, seeds_vary)
+    drawn_layout = _layout(base, layout, varies)
     variants = _variants(scenario, base, compare, overrides)
     plan = _PlanBuilder(scenario=scenario, source=worker_source(scenario),
                      overrides=tuple(overrides), base_seed=base.scenario.simulation.seed,
@@ -467,7 +523,10 @@ def plan_draws(
     # replaced by the next of the same stream, and every physical draw keeps its index
     physical, i = 0, 0
     while physical < draws and i < MAX_RAW_PER_DRAW * draws:
-        if plan.add(i, draw_value(varies, i, seed, seeds_vary), variants):
+        values = draw_value(varies, i, seed, seeds_vary)
+        if drawn_layout is not None:
+            values[LAYOUT_KEY] = layout_value(*drawn_layout, i, seed)
+        if plan.add(i, values, variants):
             physical += 1
         i += 1
     if plan.problems:
@@ -479,7 +538,8 @@ def plan_draws(
                                             f"plant ({draws} asked for); the first "
                                             f"rejected: {plan.first_rejected}")])
     tasks, notes = finish_plan(plan.planned)
-    return MonteCarloPlan(tasks=tasks, warnings=notes, base=base.scenario)
+    return MonteCarloPlan(tasks=tasks, warnings=notes, base=base.scenario,
+                          layout="" if drawn_layout is None else drawn_layout[0].spec)
 
 
 # ---------------------------------------------------------------------------------------
@@ -512,8 +572,15 @@ class VariantStats:
     successes : int
         Runs that completed and docked within the bounds (`succeeded`).
     median, worst : dict
-        Metric to its median and largest value over the runs that completed (NaN when
-        none has a number).
+        Metric to its median and worst value over the runs that completed: the largest,
+        the smallest for `SMALLER_IS_WORSE` (NaN when none has a number).
+    cleared : int
+        Runs with a ``min_clearance`` (among obstacles; 0 without the metric).
+    contact : int
+        Of those, the runs whose ``min_clearance`` is 0 or less: the hull touched an
+        obstacle.
+    stuck : list of (str, str)
+        ``(log stem, reason)`` of every run whose summary's ``status`` is ``"stuck"``.
     """
 
     variant: str
@@ -522,6 +589,9 @@ class VariantStats:
     successes: int
     median: dict[str, float] = field(default_factory=dict)
     worst: dict[str, float] = field(default_factory=dict)
+    cleared: int = 0
+    contact: int = 0
+    stuck: list[tuple[str, str]] = field(default_factory=list)
 
     @property
     def success_rate(self) -> float:
@@ -530,9 +600,20 @@ class VariantStats:
 
 
 def _values(rows: Sequence[RunRow], metric: str) -> list[float]:
-    ys = [flatten_metrics(r.metrics).get(metric) for r in rows
-          if r.status not in _NOT_RUN]
+    ys = [metric_value(r.metrics, metric) for r in rows if r.status not in _NOT_RUN]
     return [float(y) for y in ys if is_number(y)]
+
+
+def _stuck(rows: Sequence[RunRow]) -> list[tuple[str, str]]:
+    """``(log stem, reason)`` of the runs whose summary ends ``"stuck"``."""
+    out = []
+    for r in rows:
+        if r.status in _NOT_RUN or metric_value(r.metrics, STATUS_METRIC) != STUCK:
+            continue
+        why = next((str(v) for k in REASON_METRICS
+                    if (v := metric_value(r.metrics, k)) not in (None, "")), "")
+        out.append((r.stem, why))
+    return out
 
 
 def variant_stats(rows: Sequence[RunRow], variants: Sequence[str],
@@ -542,13 +623,17 @@ def variant_stats(rows: Sequence[RunRow], variants: Sequence[str],
     out = []
     for variant in variants:
         mine = [r for r in rows if r.variant == variant and r.status != REJECTED]
+        clearance = _values(mine, "min_clearance")
         stats = VariantStats(variant=variant, runs=len(mine),
                              failed=sum(r.status == FAILED for r in mine),
-                             successes=sum(succeeded(r, bounds) for r in mine))
+                             successes=sum(succeeded(r, bounds) for r in mine),
+                             cleared=len(clearance),
+                             contact=sum(c <= 0.0 for c in clearance), stuck=_stuck(mine))
         for m in metrics:
             ys = _values(mine, m)
             stats.median[m] = float(np.median(ys)) if ys else math.nan
-            stats.worst[m] = max(ys) if ys else math.nan
+            worst = min if m in SMALLER_IS_WORSE else max
+            stats.worst[m] = worst(ys) if ys else math.nan
         out.append(stats)
     return out
 
@@ -662,6 +747,8 @@ class MonteCarloResult:
     rejected : list of (int, str)
         ``(raw draw index, reason)`` of every draw that was no physical plant and was
         replaced by another (its rows have status ``"rejected"``).
+    layout : str
+        The obstacle layout's spec, ``""`` without one.
     """
 
     keys: list[str]
@@ -675,6 +762,7 @@ class MonteCarloResult:
     skipped: int = 0
     warnings: list[str] = field(default_factory=list)
     rejected: list[tuple[int, str]] = field(default_factory=list)
+    layout: str = ""
 
     @property
     def draws(self) -> int:
@@ -691,6 +779,7 @@ def run_montecarlo(
     seeds_vary: bool = False,
     compare: Sequence[str] = (),
     overrides: Sequence[str] = (),
+    layout: str | PillarLayout | None = None,
     workers: int | None = None,
     scheduler: str | None = None,
     outdir: str | Path | None = None,
@@ -700,7 +789,7 @@ def run_montecarlo(
 
     Parameters
     ----------
-    scenario, vary, draws, seed, seeds_vary, compare, overrides
+    scenario, vary, draws, seed, seeds_vary, compare, overrides, layout
         As in `plan_draws`.
     workers : int, optional
         Local worker processes (default: the core count). Ignored with ``scheduler``.
@@ -728,7 +817,7 @@ def run_montecarlo(
     def planner(runs_dir: Path) -> tuple[list[RunTask], list[str]]:
         nonlocal plan
         plan = plan_draws(scenario, vary, draws, runs_dir, seed=seed, seeds_vary=seeds_vary,
-                          compare=compare, overrides=overrides)
+                          compare=compare, overrides=overrides, layout=layout)
         return plan.tasks, plan.warnings
 
     runs = run_study(planner, out, workers=workers, scheduler=scheduler, progress=progress)
@@ -737,7 +826,7 @@ def run_montecarlo(
     bounds = acceptance_bounds(plan.base)
     csv_path = write_csv(runs.rows, out / "summary.csv",
                          ("draw", "variant", "seed", *keys, "status", "reason", "log"))
-    title = f"{plan.base.name}: {draws} draw(s) of {', '.join(keys)}"
+    title = f"{plan.base.name}: {draws} draw(s) of {describe_draws(keys, plan.layout)}"
     if rejected:
         title += f" ({len(rejected)} unphysical draw(s) redrawn)"
     metrics = robustness_metrics(runs.rows)
@@ -746,7 +835,8 @@ def run_montecarlo(
     return MonteCarloResult(keys=keys, variants=variants, rows=runs.rows, bounds=bounds,
                             stats=variant_stats(runs.rows, variants, bounds, metrics),
                             csv_path=csv_path, plot_path=plot_path, failed=runs.failed,
-                            skipped=runs.skipped, warnings=runs.warnings, rejected=rejected)
+                            skipped=runs.skipped, warnings=runs.warnings, rejected=rejected,
+                            layout=plan.layout)
 
 
 def default_outdir(scenario: str) -> Path:

@@ -346,7 +346,7 @@ def parse_override(item: str) -> tuple[list[str], Any]:
 _INDEXED = re.compile(r"^(?P<name>[^\[\]]+)(?P<index>(?:\[\d+\])+)$")
 
 
-def _steps(part: str) -> list[str | int]:
+def key_steps(part: str) -> list[str | int]:
     """A key part as the names and list indices it steps through: ``obstacles[0]`` as
     ``["obstacles", 0]``."""
     m = _INDEXED.match(part)
@@ -364,7 +364,7 @@ def apply_overrides(data: dict[str, Any], overrides: Sequence[str]) -> dict[str,
     out = copy.deepcopy(data)
     for item in overrides:
         parts, value = parse_override(item)
-        steps = [s for p in parts for s in _steps(p)]
+        steps = [s for p in parts for s in key_steps(p)]
         node: Any = out
         for i, step in enumerate(steps):
             last = i == len(steps) - 1

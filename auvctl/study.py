@@ -42,7 +42,7 @@ from auvctl.files import atomic_write
 from auvctl.log import read_log, write_log
 from auvctl.metrics import label, summarize, unit
 from auvctl.run import run_scenario, scenario_substeps
-from auvctl.scenario import LoadedScenario, Scenario, load_scenario
+from auvctl.scenario import LoadedScenario, Scenario, key_steps, load_scenario
 from auvctl.vehicle import load_vehicle
 
 if TYPE_CHECKING:
@@ -185,12 +185,16 @@ MISSING = object()
 
 
 def scenario_value(scenario: Scenario, key: str) -> Any:
-    """The value of a dotted key in a resolved scenario (JSON types), or `MISSING`."""
+    """The value of a dotted key in a resolved scenario (JSON types), or `MISSING`; a
+    part may index an array (``obstacles[0].radius``)."""
     node: Any = scenario.model_dump(mode="json")
-    for part in key.split("."):
-        if not isinstance(node, dict) or part not in node:
+    for step in (s for part in key.split(".") for s in key_steps(part)):
+        if isinstance(step, int):
+            if not isinstance(node, list) or step >= len(node):
+                return MISSING
+        elif not isinstance(node, dict) or step not in node:
             return MISSING
-        node = node[part]
+        node = node[step]
     return node
 
 
@@ -201,9 +205,24 @@ def nice_float(x: float) -> float:
 
 
 def value_text(v: Any) -> str:
-    """A value as TOML value text (strings are taken as already TOML text)."""
+    """A value as TOML value text (strings are taken as already TOML text); tables, and
+    arrays of them (a drawn obstacle layout), inline: ``[{shape = "cylinder", ...}]``."""
     if isinstance(v, str):
         return v.strip()
+    if isinstance(v, dict) or (isinstance(v, (list, tuple))
+                               and any(isinstance(x, dict) for x in v)):
+        return _inline(v)
+    if isinstance(v, np.generic):
+        v = v.item()
+    return tomli_w.dumps({"v": v}).split("=", 1)[1].strip()
+
+
+def _inline(v: Any) -> str:
+    """TOML value text on one line (tables and arrays inline)."""
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k} = {_inline(x)}" for k, x in v.items()) + "}"
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_inline(x) for x in v) + "]"
     if isinstance(v, np.generic):
         v = v.item()
     return tomli_w.dumps({"v": v}).split("=", 1)[1].strip()
@@ -550,13 +569,14 @@ def write_csv(rows: Sequence[RunRow], path: Path, fields: Sequence[str]) -> Path
     """``summary.csv``: one row per run, the fixed ``fields`` then every metric column.
 
     A field is an attribute of `RunRow` (``param``, ``seed``, ``status``...) or a varied
-    key (its TOML text); ``value`` is written as given.
+    key (its TOML text); ``value`` is written as given. A metric named as a field (the
+    summary's ``status`` of a run among obstacles) is the column ``summary.<name>``.
     """
     flat = [flatten_metrics(r.metrics) for r in rows]
     columns = list(dict.fromkeys(c for f in flat for c in f))
     with atomic_write(path) as tmp, open(tmp, "w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)
-        w.writerow([*fields, *columns])
+        w.writerow([*fields, *(f"summary.{c}" if c in fields else c for c in columns)])
         for r, f in zip(rows, flat, strict=True):
             w.writerow([*(_cell(r, k) for k in fields), *(f.get(c, "") for c in columns)])
     return path

@@ -46,12 +46,21 @@ HELP = paragraphs(
     "--draws physical plants run; every physical draw keeps its index, values and log "
     "name. A \\[plant] gets the RK4 sub-steps its stiffness needs (simulation.substeps "
     "is a lower bound). Exit code 1 if some run failed (the others still run).",
+    "--layout pillars:NMIN-NMAX draws each draw's obstacles: NMIN..NMAX vertical "
+    "pillars of every depth, radius 0.5-1.5 m (radius=LO-HI), axes within 3 m "
+    "(corridor=W) of the reference path's xy-track, a layout that blocks the start or "
+    "the dock drawn again; they replace the scenario's \\[\\[obstacles]] and are in "
+    "summary.csv's obstacles column and every log. Among obstacles the table adds the "
+    "obstacle metrics, the runs in contact (min clearance <= 0) and those that ended "
+    "stuck, with their reason.",
 )
 EPILOG = (
     "[bold]Examples[/]\n\n"
     "auvctl montecarlo case1_spiral --draws 100 --vary plant.scale.added_mass=0.7:1.3 "
     "--vary plant.scale.damping=0.7:1.3 --seeds-vary --compare controller.type=baseline\n\n"
     "auvctl montecarlo case2_test1 --draws 5 --vary sigma=0.5:2 --set simulation.duration=60"
+    "\n\n"
+    "auvctl montecarlo scenarios/case1_obstacles.toml --draws 100 --layout pillars:3-6 --fast"
 )
 
 
@@ -59,8 +68,9 @@ def montecarlo(
     scenario: Annotated[
         str, typer.Argument(metavar="SCENARIO", help="Scenario TOML file or shipped name.")
     ] = "case1_spiral",
-    draws: Annotated[int, typer.Option("--draws", "-n", help="Number of draws (of physical "
-                                       "plants: unphysical ones are redrawn).")] = 10,
+    draws: Annotated[int, typer.Option("--draws", "--runs", "-n", help="Number of draws (of "
+                                       "physical plants: unphysical ones are redrawn).")
+                     ] = 10,
     vary: Annotated[
         list[str] | None,
         typer.Option("--vary", metavar="KEY=LO:HI", help="A scalar key (dotted, or a short "
@@ -69,6 +79,13 @@ def montecarlo(
     ] = None,
     seeds_vary: Annotated[bool, typer.Option("--seeds-vary", help="Draw the wave seed "
                                              "(simulation.seed) too.")] = False,
+    layout: Annotated[
+        str | None,
+        typer.Option("--layout", metavar="pillars:NMIN-NMAX[,radius=LO-HI][,corridor=W]",
+                     help="Draw each draw's obstacles: NMIN..NMAX pillars round the "
+                     "reference path (radius 0.5-1.5 m, within 3 m of its xy-track "
+                     "unless given).", show_default=False),
+    ] = None,
     compare: Annotated[
         list[str] | None,
         typer.Option("--compare", metavar="KEY=VALUE", help="Run every draw again with this "
@@ -95,7 +112,7 @@ def montecarlo(
                                   lambda on_run: run_montecarlo(
                                       scenario=scenario, vary=list(vary or []), draws=draws,
                                       seed=seed, seeds_vary=seeds_vary,
-                                      compare=list(compare or []),
+                                      compare=list(compare or []), layout=layout,
                                       overrides=with_fast(set_, fast), workers=workers,
                                       scheduler=scheduler, outdir=outdir, progress=on_run))
     for w in res.warnings:
@@ -107,13 +124,34 @@ def montecarlo(
                   f"definite) and were redrawn: draw(s) "
                   f"{', '.join(str(d) for d, _ in res.rejected)}; rows with status "
                   "'rejected' in summary.csv", soft_wrap=True)
+    _print_stuck(res)
     fail_on_failed_runs(res)
+
+
+def _print_stuck(res: Any) -> None:
+    """The runs that ended stuck at an obstacle, with their reason, per variant."""
+    for s in res.stats:
+        for stem, why in s.stuck:
+            out.print(f"stuck: {stem}" + (f" ({s.variant})" if len(res.stats) > 1 else "")
+                      + (f": {why}" if why else ""), soft_wrap=True, markup=False)
+
+
+def _obstacle_rows(table: Table, res: Any) -> None:
+    """The runs in contact and the stuck ones, when the runs are among obstacles."""
+    if any(s.cleared for s in res.stats):
+        table.add_row("in contact (min clearance <= 0)", "", "",
+                      *(c for s in res.stats for c in (f"{s.contact}/{s.cleared}", "")))
+    if any(s.stuck for s in res.stats):
+        table.add_row("ended stuck", "", "",
+                      *(c for s in res.stats for c in (f"{len(s.stuck)}/{s.runs}", "")))
 
 
 def _print_montecarlo(res: Any) -> None:
     from auvctl.metrics import label, unit
+    from auvctl.montecarlo import describe_draws
 
-    table = Table(title=f"Monte Carlo: {res.draws} draw(s) of {', '.join(res.keys)}",
+    table = Table(title=f"Monte Carlo: {res.draws} draw(s) of "
+                  f"{describe_draws(res.keys, res.layout)}",
                   title_justify="left", box=box.SIMPLE_HEAD, padding=(0, 1),
                   caption="success: the run completed and docked within the bounds of "
                   "every docking error; median and worst over the completed runs",
@@ -130,6 +168,7 @@ def _print_montecarlo(res: Any) -> None:
     if any(s.failed for s in res.stats):
         table.add_row("failed or diverged", "", "",
                       *(c for s in res.stats for c in (str(s.failed), "")))
+    _obstacle_rows(table, res)
     for metric in res.stats[0].median:
         if all(math.isnan(s.median[metric]) for s in res.stats):
             continue
