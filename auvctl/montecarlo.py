@@ -208,8 +208,9 @@ def _vary(base: LoadedScenario, key: str, lo: float, hi: float) -> Vary:
     current = scenario_value(base.scenario, key)
     if current is not MISSING and (isinstance(current, bool)
                                    or not isinstance(current, (int, float))):
+        entry = f" (an entry: {key}[0])" if isinstance(current, list) else ""
         raise InputError("--vary", [Problem(key, f"is not a scalar number ({current!r}); "
-                                                 "only scalar keys can be drawn")])
+                                                 f"only scalar keys can be drawn{entry}")])
     integer = isinstance(current, int) and not isinstance(current, bool)
     if integer and (lo != math.floor(lo) or hi != math.floor(hi)):
         raise InputError("--vary", [Problem(key, "is an integer key; give integer LO:HI")])

@@ -154,7 +154,9 @@ def _print_montecarlo(res: Any) -> None:
                   f"{describe_draws(res.keys, res.layout)}",
                   title_justify="left", box=box.SIMPLE_HEAD, padding=(0, 1),
                   caption="success: the run completed and docked within the bounds of "
-                  "every docking error; median and worst over the completed runs",
+                  "every docking error; median and worst over the completed runs"
+                  + ("; the worst min clearance is the smallest"
+                     if "min_clearance" in res.stats[0].median else ""),
                   caption_justify="left")
     table.add_column("metric")
     table.add_column("unit")
