@@ -304,7 +304,12 @@ def _layout(base: LoadedScenario, layout: str | PillarLayout | None,
         if v.key == LAYOUT_KEY or v.key.startswith((f"{LAYOUT_KEY}.", f"{LAYOUT_KEY}[")):
             raise InputError("--vary", [Problem(v.key, "the --layout draws the obstacles: "
                                                        "their keys cannot be drawn too")])
-    return parsed, Corridor.of(base.scenario)
+    corridor = Corridor.of(base.scenario)
+    # the scenario with draw 0's pillars: what obstacles need (the condensed QPs, the
+    # proposed controller) is one message here, not one a draw
+    load_scenario(base.source, [*base.overrides, f"{LAYOUT_KEY}="
+                                f"{value_text(layout_value(parsed, corridor, 0, 0))}"])
+    return parsed, corridor
 
 
 def describe_draws(keys: Sequence[str], layout: str = "") -> str:
