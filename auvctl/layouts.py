@@ -29,7 +29,7 @@ import numpy as np
 from auvctl.errors import InputError, Problem
 from auvctl.kinematics import Array
 from auvctl.obstacles import ObstacleSettings, check_obstacle_poses, reference_path
-from auvctl.scenario import Scenario, _goal_position
+from auvctl.scenario import Scenario, goal_position
 from auvctl.validation import KeyedValueError
 from auvctl.vehicle import load_vehicle
 
@@ -168,7 +168,7 @@ class Corridor:
         length = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(track, axis=0), axis=1))]
         sim = s.simulation
         return cls(track, length, np.asarray(s.initial.eta[:3], dtype=float),
-                   _goal_position(s.reference), hull + s.avoidance.margin,
+                   goal_position(s.reference), hull + s.avoidance.margin,
                    sim.steps * sim.Ts)
 
     def at(self, arc: float) -> tuple[Array, Array]:

@@ -199,7 +199,7 @@ class Scenario(StrictModel):
                                   "hull_radius (m): the size kept clear of obstacles")
         sim = self.simulation
         check_obstacle_poses(self.obstacles, np.asarray(self.initial.eta[:3]),
-                             _goal_position(self.reference), hull, self.avoidance.margin,
+                             goal_position(self.reference), hull, self.avoidance.margin,
                              sim.steps * sim.Ts)
         return self
 
@@ -249,7 +249,7 @@ class Scenario(StrictModel):
         return tomli_w.dumps(data)
 
 
-def _goal_position(reference: Any) -> np.ndarray | None:
+def goal_position(reference: Any) -> np.ndarray | None:
     """The position the vehicle comes to rest at: the docking pose's, else a waypoint
     reference's last point (held), else None (a spiral without docking)."""
     if reference.docking is not None:
