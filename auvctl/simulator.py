@@ -24,6 +24,7 @@ from auvctl.environment import WaveModel, current_body
 from auvctl.estimator.base import Estimator
 from auvctl.faults import EVENT_KIND, FaultSchedule, KnownFaults, ThrusterFault
 from auvctl.kinematics import Array
+from auvctl.obstacles import ObstacleStep
 from auvctl.sensors import MeasurementModel
 from auvctl.thrusters import Thrusters
 from auvctl.vehicle import Vehicle
@@ -149,15 +150,15 @@ class Plant:
 
 @dataclass(frozen=True)
 class Event:
-    """Something that happened at one time of a run (a thruster fault), ``/events`` of
-    the log.
+    """Something that happened at one time of a run (a thruster fault, the vehicle stuck at
+    an obstacle or free again), ``/events`` of the log.
 
     Attributes
     ----------
     time : float
         ``t_k`` of the step it took effect at, s.
     kind : str
-        What it is (`auvctl.faults.EVENT_KIND`).
+        What it is (`auvctl.faults.EVENT_KIND`, `STUCK_KIND`, `UNSTUCK_KIND`).
     text : str
         One line saying what happened.
     """
@@ -174,6 +175,16 @@ THRUST_FIELDS = ("thrust", "thrust_clipped", "thrust_actual")
 SOLVER_MESSAGE = "message"
 #: the optional series of what the controller was given instead of the true state
 OBSERVER_FIELDS = ("measured_eta", "measured_nu", "estimated_eta", "estimated_nu")
+#: the optional series of a run with obstacles (`auvctl.obstacles.ObstacleStep` per step)
+OBSTACLE_FIELDS = ("obstacle_slots", "obstacle_active_rows", "obstacle_slack",
+                   "obstacle_aim", "obstacle_stuck")
+#: the event kinds of `ObstacleStep.stuck` turning on and off (``/events/kind``)
+STUCK_KIND = "stuck"
+UNSTUCK_KIND = "unstuck"
+#: the stretch before a stuck event over which its text gives the error's growth, s
+STUCK_GROWTH_WINDOW = 5.0
+#: a slot's slack above this (m) counts its obstacle as pressing in a stuck event's text
+SLACK_TOL = 1e-6
 
 
 @dataclass
@@ -229,8 +240,20 @@ class SimulationResult:
     thrust_actual : (n, m) array or None
         The plant's actual thruster forces at ``t_k`` (after the lags, and a fault of that
         step), N.
+    obstacle_slots : (n, K) int array or None
+        For a run with obstacles (None without): the obstacle of each of the ``K`` slots
+        of the rows' block per step (its index in ``[[obstacles]]``; -1: unused slot).
+    obstacle_active_rows : (n, K) int array or None
+        Per step and slot, the rows holding with equality in the applied plan.
+    obstacle_slack : (n, K) array or None
+        Per step and slot, the MPC's slack, m.
+    obstacle_aim : (n, 3) array or None
+        The position the governor aimed at, m (NED).
+    obstacle_stuck : (n,) bool array or None
+        The controller's stuck flag per step (`auvctl.obstacles.ObstacleStep.stuck`).
     events : list of Event
-        What happened during the run besides the series (thruster faults), in order.
+        What happened during the run besides the series (thruster faults, the vehicle
+        stuck at an obstacle and free again), in order.
     """
 
     time: Array
@@ -257,6 +280,11 @@ class SimulationResult:
     thrust: Array | None = None
     thrust_clipped: Array | None = None
     thrust_actual: Array | None = None
+    obstacle_slots: Array | None = None
+    obstacle_active_rows: Array | None = None
+    obstacle_slack: Array | None = None
+    obstacle_aim: Array | None = None
+    obstacle_stuck: Array | None = None
     events: list[Event] = field(default_factory=list)
 
     @property
@@ -340,12 +368,24 @@ class SimulationResult:
             thrust_actual=np.full((n, m), np.nan) if m else None,
         )
 
+    def allocate_obstacles(self, slots: int) -> None:
+        """The obstacle series (`OBSTACLE_FIELDS`) for ``slots`` slots per step, on the
+        first step that reports obstacles (a row no step filled: slots -1, no active row,
+        slack 0, aim NaN, not stuck)."""
+        n = self.n
+        self.obstacle_slots = np.full((n, slots), -1, dtype=np.int32)
+        self.obstacle_active_rows = np.zeros((n, slots), dtype=np.int32)
+        self.obstacle_slack = np.zeros((n, slots))
+        self.obstacle_aim = np.full((n, 3), np.nan)
+        self.obstacle_stuck = np.zeros(n, dtype=bool)
+
     def truncate(self, n: int) -> None:
         """Keep the first ``n`` rows (after an early stop)."""
         for name in ("time", "eta", "nu", "tau", "desired", "reachable", "tau_wave",
                      "current_body", "step_time", "dnu", "degraded"):
             setattr(self, name, getattr(self, name)[:n])
-        for name in ("tau_clipped", "estimator_time", *OBSERVER_FIELDS, *THRUST_FIELDS):
+        for name in ("tau_clipped", "estimator_time", *OBSERVER_FIELDS, *THRUST_FIELDS,
+                     *OBSTACLE_FIELDS):
             if getattr(self, name) is not None:
                 setattr(self, name, getattr(self, name)[:n])
         for d in self.solver.values():
@@ -382,7 +422,43 @@ def _record(res: SimulationResult, k: int, out: ControlStep,
         d["iterations"][k] = rec.iterations
         d["objective"][k] = rec.objective
         d[SOLVER_MESSAGE][k] = rec.message
+    if out.obstacles is not None:
+        _record_obstacles(res, k, out.obstacles)
     return u, tau
+
+
+def _record_obstacles(res: SimulationResult, k: int, step: ObstacleStep) -> None:
+    """Row ``k`` of the obstacle series (allocated on the first such step), and a stuck or
+    unstuck `Event` when ``step.stuck`` differs from row ``k - 1``'s (after the row's
+    state and references are recorded: the event's text reads them)."""
+    if res.obstacle_slots is None:
+        res.allocate_obstacles(len(step.slots))
+    res.obstacle_slots[k] = step.slots
+    res.obstacle_active_rows[k] = step.active_rows
+    res.obstacle_slack[k] = step.slack
+    res.obstacle_aim[k] = step.aim
+    stuck = bool(step.stuck)
+    res.obstacle_stuck[k] = stuck
+    if stuck != (k > 0 and bool(res.obstacle_stuck[k - 1])):
+        res.events.append(Event(float(res.time[k]), STUCK_KIND if stuck else UNSTUCK_KIND,
+                                step.reason or stuck_text(res, k, step)))
+
+
+def stuck_text(res: SimulationResult, k: int, step: ObstacleStep) -> str:
+    """One line on row ``k`` for a stuck or unstuck event whose step gave no reason: the
+    speed, the obstacles whose rows are active (or slack), and the position error with its
+    growth over the last `STUCK_GROWTH_WINDOW` seconds."""
+    speed = float(np.linalg.norm(res.nu[k, :3]))
+    pressing = [int(o) for o, a, s in zip(step.slots, step.active_rows, step.slack,
+                                          strict=True)
+                if o >= 0 and (a > 0 or s > SLACK_TOL)]
+    which = (", ".join(f"obstacles[{o}]" for o in pressing) + " active" if pressing
+             else "no obstacle's rows active")
+    error = np.linalg.norm(res.eta[: k + 1, :3] - res.desired[: k + 1, :3], axis=1)
+    t = res.time[: k + 1]
+    j = int(np.searchsorted(t, t[k] - STUCK_GROWTH_WINDOW - 1e-9))
+    return (f"speed {speed:.3g} m/s, {which}, position error {error[k]:.3g} m "
+            f"({error[k] - error[j]:+.3g} m in {t[k] - t[j]:.3g} s)")
 
 
 def _record_thrust(res: SimulationResult, k: int, out: ControlStep,
