@@ -20,9 +20,12 @@ attributes ``plant_vehicle``, ``plant_vehicle_file``, ``plant_scale``, ``measure
 ``estimator`` (JSON text). A run of a vehicle with thrusters adds, optional as those are,
 ``/input/thrust``, ``/input/thrust_clipped`` and ``/input/thrust_actual`` on a ``thruster``
 dimension (labels ``T1..Tn``), the thruster table ``/thrusters`` and the run's events
-``/events`` (thruster faults) on an ``event`` dimension: a log without thrusters is the
-same as before them, and an older reader of version 2 reads the rest of one with them.
-`read_log` reads both versions.
+``/events`` (thruster faults; the vehicle stuck at an obstacle and free again) on an
+``event`` dimension: a log without thrusters is the same as before them, and an older
+reader of version 2 reads the rest of one with them. A run with obstacles adds, as
+optional, ``/obstacles``: the obstacles as given (on an ``obstacle`` dimension), the hull
+radius and margin as attributes, and the avoidance's series per step (on a ``slot``
+dimension). `read_log` reads both versions.
 
 Writing is atomic: the log is written to a temporary file in the destination folder and
 renamed over the destination only once it is complete, so an existing log of the same name
@@ -32,6 +35,7 @@ is never damaged by a failed or interrupted write.
 from __future__ import annotations
 
 import datetime as _dt
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,7 +49,13 @@ from auvctl.controller.base import Fallback, SolveStatus
 from auvctl.errors import AuvctlError, InputError, Problem
 from auvctl.files import atomic_write
 from auvctl.kinematics import ETA_COLUMNS, NU_COLUMNS, TAU_COLUMNS
-from auvctl.simulator import SOLVER_FIELDS, SOLVER_MESSAGE, Event, SimulationResult
+from auvctl.simulator import (
+    OBSTACLE_FIELDS,
+    SOLVER_FIELDS,
+    SOLVER_MESSAGE,
+    Event,
+    SimulationResult,
+)
 
 if TYPE_CHECKING:
     from auvctl.scenario import LoadedScenario
@@ -97,6 +107,9 @@ COLUMN_DIMENSIONS: dict[str, tuple[tuple[str, ...], str]] = {
     "dof": (ETA_COLUMNS, "component of eta: position and orientation, NED"),
     "dof_nu": (NU_COLUMNS, "component of nu: body-fixed linear and angular velocity"),
     "dof_tau": (TAU_COLUMNS, "component of tau: body-fixed force and moment"),
+    # a run with obstacles only (scales are made on first use: other logs have neither)
+    "position": (("x", "y", "z"), "component of a position or velocity, NED"),
+    "z_end": (("z_top", "z_bottom"), "end of a cylinder's depth span, NED"),
 }
 # the middle axis of the (n, N, 6) prediction
 HORIZON = "horizon"
@@ -105,6 +118,18 @@ THRUSTER = "thruster"
 THRUSTER_LONG_NAME = "thruster, numbered T1..Tn as the vehicle file lists them"
 #: the axis of ``/events`` (optional), numbered from 1 in the order of the run
 EVENT = "event"
+#: the obstacles' axis (optional): their index in ``[[obstacles]]``, from 0 (as the slots
+#: name them)
+OBSTACLE = "obstacle"
+#: the slots of the obstacle rows' block (optional), numbered from 1
+SLOT = "slot"
+#: the numbered dimensions: name -> (first number, long_name); units "1"
+_NUMBERED: dict[str, tuple[int, str]] = {
+    HORIZON: (1, "prediction step j of Delta nu(k+j|k)"),
+    EVENT: (1, "event number, in the order of the run"),
+    OBSTACLE: (0, "obstacle, its index in [[obstacles]] (from 0)"),
+    SLOT: (1, "slot of the obstacle rows' block"),
+}
 
 # path -> (SimulationResult field, long_name) of the optional (n, m) thruster series
 _THRUST_SERIES: dict[str, tuple[str, str]] = {
@@ -128,14 +153,42 @@ _THRUSTER_TABLE: dict[str, tuple[str, str, str]] = {
 # the events (optional): Event field -> (dataset, units, long_name)
 _EVENTS: dict[str, tuple[str, str, str]] = {
     "time": ("events/t", "s", "t_k of the step the event took effect at"),
-    "kind": ("events/kind", "1", "what it is (thruster_fault)"),
+    "kind": ("events/kind", "1", "what it is"),  # the kinds of the log follow (`_write_events`)
     "text": ("events/text", "1", "what happened"),
 }
-#: the dimensions of the datasets whose first axis is not time
+# the obstacles as given (optional): ObstacleSettings key -> (units, long_name), in
+# /obstacles/<key>
+_OBSTACLE_TABLE: dict[str, tuple[str, str]] = {
+    "shape": ("1", "sphere or cylinder (vertical: its axis along NED z)"),
+    "center": ("m", "centre at t = 0, NED, as given (a cylinder's axis [x, y]: z NaN "
+                    "when not given, unused)"),
+    "radius": ("m", "radius"),
+    "velocity": ("m/s", "constant velocity, NED"),
+    "z_range": ("m", "[z_top, z_bottom] a cylinder spans at t = 0 (-inf, inf: not given, "
+                     "every depth)"),
+}
+# the obstacle series (optional): path -> (SimulationResult field, units, long_name)
+_OBSTACLE_SERIES: dict[str, tuple[str, str, str]] = {
+    "obstacles/slots": ("obstacle_slots", "1", "the obstacle of each slot of the rows' "
+                                               "block (its index; -1: unused slot)"),
+    "obstacles/active_rows": ("obstacle_active_rows", "1", "rows of the slot holding with "
+                                                           "equality in the applied plan"),
+    "obstacles/slack": ("obstacle_slack", "m", "the MPC's slack of the slot"),
+    "obstacles/aim": ("obstacle_aim", "m", "the position the governor aimed at, NED"),
+    "obstacles/stuck": ("obstacle_stuck", "1", "the controller's stuck flag"),
+}
+assert tuple(f for f, *_ in _OBSTACLE_SERIES.values()) == OBSTACLE_FIELDS
+#: the dimensions of the datasets whose axes are not (time, the dimension of ``columns``)
 _FIXED_DIMENSIONS: dict[str, tuple[str, ...]] = {
     "thrusters/allocation": ("dof_tau", THRUSTER),
     **{path: (THRUSTER,) for key, (path, *_) in _THRUSTER_TABLE.items() if key != "T"},
     **{path: (EVENT,) for path, *_ in _EVENTS.values()},
+    "obstacles/shape": (OBSTACLE,),
+    "obstacles/center": (OBSTACLE, "position"),
+    "obstacles/radius": (OBSTACLE,),
+    "obstacles/velocity": (OBSTACLE, "position"),
+    "obstacles/z_range": (OBSTACLE, "z_end"),
+    **{f"obstacles/{key}": ("time", SLOT) for key in ("slots", "active_rows", "slack")},
 }
 
 # per-QP field -> (units, long_name)
@@ -225,12 +278,10 @@ def _attach_dimensions(f: h5py.File, thrusters: tuple[str, ...] = ()) -> None:
         for axis, dim in enumerate(_dimensions(ds, column_dims)):
             if dim == "time":
                 scale = f["time"]
-            elif dim == HORIZON:
-                scale = _scale(f, HORIZON, np.arange(1, ds.shape[axis] + 1), "1",
-                               "prediction step j of Delta nu(k+j|k)")
-            elif dim == EVENT:
-                scale = _scale(f, EVENT, np.arange(1, ds.shape[axis] + 1), "1",
-                               "event number, in the order of the run")
+            elif dim in _NUMBERED:
+                first, long_name = _NUMBERED[dim]
+                scale = _scale(f, dim, np.arange(first, first + ds.shape[axis]), "1",
+                               long_name)
             else:
                 labels, long_name = column_dims[dim]
                 scale = _scale(f, dim, np.array(labels, dtype=h5py.string_dtype()), None,
@@ -293,15 +344,60 @@ def _write_thrusters(f: h5py.File, res: SimulationResult) -> None:
             ds = f.create_dataset(path, data=np.asarray(table[key], dtype=float))
             _describe(ds, units, long_name)
         f["thrusters"].attrs["long_name"] = "the plant's thrusters, as its vehicle file says"
-    if res.events:
-        for key, (path, units, long_name) in _EVENTS.items():
-            values = [getattr(e, key) for e in res.events]
-            if key == "time":
-                ds = f.create_dataset(path, data=np.asarray(values, dtype=float))
-            else:
-                ds = f.create_dataset(path, data=np.array(values, dtype=object),
-                                      dtype=h5py.string_dtype())
-            _describe(ds, units, long_name)
+    _write_events(f, res.events)
+
+
+def _write_events(f: h5py.File, events: Sequence[Event]) -> None:
+    """``/events``, when there are some; ``kind``'s long_name lists the kinds present."""
+    if not events:
+        return
+    for key, (path, units, long_name) in _EVENTS.items():
+        values = [getattr(e, key) for e in events]
+        if key == "time":
+            ds = f.create_dataset(path, data=np.asarray(values, dtype=float))
+        else:
+            ds = f.create_dataset(path, data=np.array(values, dtype=object),
+                                  dtype=h5py.string_dtype())
+        if key == "kind":
+            long_name += f" ({', '.join(dict.fromkeys(values))})"
+        _describe(ds, units, long_name)
+
+
+def _write_obstacles(f: h5py.File, res: SimulationResult) -> None:
+    """``/obstacles`` of a run with obstacles (``metadata["obstacles"]``, `auvctl.run.
+    obstacle_metadata`): the tables as given, ``hull_radius`` and ``margin`` (m) as the
+    group's attributes, and the series per step when the controller reported them."""
+    meta = res.metadata.get("obstacles")
+    if not meta:
+        return
+    table = meta["obstacles"]
+    g = f.create_group("obstacles")
+    g.attrs["long_name"] = "the obstacles and what the controller did about them"
+    g.attrs["hull_radius"] = float(meta["hull_radius"])
+    g.attrs["margin"] = float(meta["margin"])
+    for key, (units, long_name) in _OBSTACLE_TABLE.items():
+        if key == "shape":
+            ds = g.create_dataset(key, data=np.array([o[key] for o in table], dtype=object),
+                                  dtype=h5py.string_dtype())
+        else:
+            ds = g.create_dataset(key, data=np.array([_padded(o, key) for o in table]))
+        _describe(ds, units, long_name)
+    for path, (name, units, long_name) in _OBSTACLE_SERIES.items():
+        if getattr(res, name) is not None:
+            ds = f.create_dataset(path, data=np.asarray(getattr(res, name)))
+            _describe(ds, units, long_name, ("x", "y", "z") if name == "obstacle_aim"
+                      else None)
+
+
+def _padded(o: dict[str, Any], key: str) -> float | list[float]:
+    """An obstacle table's entry as a fixed-width row: a centre of 3 (NaN for a missing z),
+    a z_range of 2 (-inf, inf when not given)."""
+    v = o[key]
+    if key == "center":
+        return [*map(float, v), *[math.nan] * (3 - len(v))]
+    if key == "z_range":
+        return [-math.inf, math.inf] if v is None else [float(x) for x in v]
+    return [float(x) for x in v] if isinstance(v, list) else float(v)
 
 
 def _write_solver(f: h5py.File, res: SimulationResult) -> None:
@@ -375,6 +471,7 @@ def _write_attributes(f: h5py.File, res: SimulationResult) -> None:
 def _write(f: h5py.File, res: SimulationResult) -> None:
     _write_series(f, res)
     _write_thrusters(f, res)
+    _write_obstacles(f, res)
     _write_solver(f, res)
     _write_prediction(f, res)
     _attach_dimensions(f, _thruster_names(res))
@@ -468,9 +565,13 @@ def _read(f: h5py.File, path: Path) -> SimulationResult:
     # the thruster series are there together or not at all (a vehicle without thrusters)
     thrust = ({field: np.asarray(get(p), dtype=float) for p, (field, _) in _THRUST_SERIES.items()}
               if "input/thrust" in f else {})
+    # the obstacle series are there together, or not at all (no obstacles, or no step
+    # reported them)
+    obstacles = ({field: get(p) for p, (field, *_rest) in _OBSTACLE_SERIES.items()}
+                 if "obstacles/slots" in f else {})
 
     for name, arr in [*arrays.items(), ("step_time", step_time), ("dnu", dnu),
-                      ("degraded", degraded), *thrust.items(),
+                      ("degraded", degraded), *thrust.items(), *obstacles.items(),
                       *([("tau_clipped", tau_clipped)] if tau_clipped is not None else [])]:
         if arr.shape[:1] != (n,):
             raise _bad(path, f"damaged log: {name} has {arr.shape[:1]} rows, /time has {n}")
@@ -485,10 +586,52 @@ def _read(f: h5py.File, path: Path) -> SimulationResult:
         step_time=np.asarray(step_time, dtype=float), solver=solver, dnu=dnu,
         degraded=degraded, tau_clipped=tau_clipped, complete=bool(a["complete"]),
         stop_reason=_text(a["stop_reason"]), **thrust, events=_read_events(f),
+        **_obstacle_series(obstacles),
     )
     res.metadata = _metadata(a, path, thrusters=bool(thrust))
     res.metadata["thrusters"] = _read_thruster_table(f, path) if thrust else None
+    res.metadata["obstacles"] = _read_obstacle_table(f, path)
     return res
+
+
+def _obstacle_series(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The obstacle series read back with the dtypes `SimulationResult.allocate_obstacles`
+    gives them."""
+    if not arrays:
+        return {}
+    out = {k: np.asarray(v, dtype=np.int32) for k, v in arrays.items()
+           if k in ("obstacle_slots", "obstacle_active_rows")}
+    out["obstacle_slack"] = np.asarray(arrays["obstacle_slack"], dtype=float)
+    out["obstacle_aim"] = np.asarray(arrays["obstacle_aim"], dtype=float)
+    out["obstacle_stuck"] = np.asarray(arrays["obstacle_stuck"], dtype=bool)
+    return out
+
+
+def _read_obstacle_table(f: h5py.File, path: Path) -> dict[str, Any] | None:
+    """The metadata's obstacles (`auvctl.run.obstacle_metadata`) from ``/obstacles``; None
+    when the log has none."""
+    if "obstacles" not in f:
+        return None
+    g = f["obstacles"]
+    missing = [k for k in _OBSTACLE_TABLE if k not in g]
+    missing += [k for k in ("hull_radius", "margin") if k not in g.attrs]
+    if missing:
+        raise _bad(path, f"incomplete log: /obstacles lacks {', '.join(missing)}")
+    shapes = list(g["shape"].asstr()[()])
+    columns = {k: np.asarray(g[k][()], dtype=float) for k in _OBSTACLE_TABLE if k != "shape"}
+    table = []
+    for i, shape in enumerate(shapes):
+        center = columns["center"][i]
+        z = columns["z_range"][i]
+        table.append({
+            "shape": shape,
+            "center": [float(c) for c in center if not math.isnan(c)],
+            "radius": float(columns["radius"][i]),
+            "velocity": columns["velocity"][i].tolist(),
+            "z_range": None if np.all(np.isinf(z)) else z.tolist(),
+        })
+    return {"obstacles": table, "hull_radius": float(g.attrs["hull_radius"]),
+            "margin": float(g.attrs["margin"])}
 
 
 def _read_thruster_table(f: h5py.File, path: Path) -> dict[str, Any]:

@@ -266,6 +266,17 @@ def thruster_metadata(vehicle: Vehicle) -> dict[str, Any] | None:
             "f_max": thr.f_max.tolist(), "time_constant": thr.time_constant.tolist()}
 
 
+def obstacle_metadata(s: Scenario, vehicle: Vehicle) -> dict[str, Any] | None:
+    """The obstacles of a run's metadata (the log's ``/obstacles``, read by the metrics and
+    the figures): ``obstacles`` (the ``[[obstacles]]`` tables as given), ``hull_radius``
+    (the controller's vehicle's, m) and ``margin`` (m); None without obstacles."""
+    if not s.obstacles:
+        return None
+    return {"obstacles": [o.model_dump() for o in s.obstacles],
+            "hull_radius": float(vehicle.spec.hull_radius),
+            "margin": float(s.avoidance.margin)}
+
+
 def run_scenario(
     loaded: LoadedScenario,
     on_step: StepCallback | None = None,
@@ -320,6 +331,7 @@ def run_scenario(
         # metrics and the figures; in the log as /thrusters and the stored scenario
         "thrusters": thruster_metadata(run.plant.vehicle),
         "faults": [f.model_dump() for f in s.faults],
+        "obstacles": obstacle_metadata(s, run.vehicle),
     }
     return res
 
