@@ -1,6 +1,8 @@
 """Summary numbers of a run: tracking and docking errors, constraint violations, fallbacks
 and controller timing; for a vehicle with thrusters their bounds, saturation, chatter and
-effort, and the transient after each thruster fault.
+effort, and the transient after each thruster fault; for a run with obstacles the
+clearance, the time inside the margin, the slack, the stalls near obstacles, the path's
+length and whether the vehicle ended stuck.
 
 `summarize` returns a flat dict of plain numbers (one CSV column per key in a sweep);
 `UNITS` and `LABELS` say what each key means, `summary_rows` lays them out for a table.
@@ -16,7 +18,8 @@ import numpy as np
 
 from auvctl.controller.settings import workspace_bounds
 from auvctl.kinematics import ETA_COLUMNS, wrap_angle
-from auvctl.simulator import SimulationResult
+from auvctl.obstacles import Obstacle, ObstacleSettings, clearance, obstacles_from
+from auvctl.simulator import STUCK_KIND, UNSTUCK_KIND, SimulationResult
 
 #: the final stretch of a run over which the docking error is averaged, s
 DOCKING_WINDOW = 30.0
@@ -27,6 +30,11 @@ MOVE_TOL = 1e-12
 #: a thruster is "at a bound" within this fraction of its range ``f_max - f_min`` (9 mN
 #: for -40..50 N): an interior-point solver's answer on an active bound is that close
 AT_BOUND_TOL = 1e-4
+#: within this clearance of an obstacle the vehicle is "near" it: an encounter is a
+#: maximal stretch of rows near one obstacle, m
+NEAR_CLEARANCE = 1.5
+#: below this speed ``|nu[:3]|`` the vehicle "stalls" (near an obstacle), m/s
+STALL_SPEED = 0.1
 
 _POS = ETA_COLUMNS[:3]
 _DOF = ETA_COLUMNS
@@ -48,6 +56,20 @@ UNITS: dict[str, str] = {
     "violation_velocity": "m/s",
     "violation_theta": "rad",
     "violation_workspace": "m",
+    # a run with obstacles only (`obstacle_metrics`)
+    "clearance_min": "m",
+    "violation_margin": "m",
+    "time_in_margin": "s",
+    "slack_max": "m",
+    "stall_time": "s",
+    "stall_time_encounter_max": "s",
+    "encounters": "",
+    "path_length": "m",
+    "path_length_reference": "m",
+    "path_length_extra": "m",
+    "stuck_time": "s",
+    "stuck_events": "",
+    "obstacle_status": "",
     # a vehicle with thrusters only (`thruster_metrics`)
     "violation_thrust": "N",
     "thrust_saturated": "",
@@ -75,6 +97,20 @@ LABELS: dict[str, str] = {
     "violation_velocity": "largest violation of |u|,|v|,|w| <= velocity_max",
     "violation_theta": "largest violation of |theta| <= theta_max",
     "violation_workspace": "largest distance of the position outside the workspace",
+    "clearance_min": "smallest clearance, hull sphere to an obstacle's surface",
+    "violation_margin": "largest intrusion into the margin (margin - clearance)",
+    "time_in_margin": "time with a clearance below the margin",
+    "slack_max": "largest slack of the obstacle rows",
+    "stall_time": f"time below {STALL_SPEED:g} m/s within {NEAR_CLEARANCE:g} m of an "
+                  "obstacle",
+    "stall_time_encounter_max": "  the most in one encounter",
+    "encounters": f"encounters (stretches within {NEAR_CLEARANCE:g} m of an obstacle)",
+    "path_length": "path length",
+    "path_length_reference": "  the reference's (y^d)",
+    "path_length_extra": "  extra path length (path - reference)",
+    "stuck_time": "time flagged stuck at an obstacle",
+    "stuck_events": "stuck events",
+    "obstacle_status": "among the obstacles, at the end",
     "violation_thrust": "largest violation of the thruster bounds the controller had",
     "thrust_saturated": "share of steps with a thruster at a bound",
     "thrust_energy": "sum of |F_i(k)| Ts over thrusters and steps",
@@ -189,6 +225,7 @@ def summarize(result: SimulationResult) -> dict[str, Any]:
         - ``step_time_median``, ``step_time_p99``: controller wall time per step, ms.
         - for a vehicle with thrusters, `thruster_metrics` (``violation_tau_*`` are then
           NaN: no box on ``tau`` applies).
+        - for a run with obstacles (``metadata["obstacles"]``), `obstacle_metrics`.
     """
     limits = result.metadata["limits"]
     workspace = result.metadata.get("workspace")
@@ -248,7 +285,107 @@ def summarize(result: SimulationResult) -> dict[str, Any]:
         out["violation_tau_force"] = out["violation_tau_moment"] = math.nan
         out.update(thruster_metrics(result))
         out.update(fault_metrics(result, err, valid))
+    if (result.metadata or {}).get("obstacles"):
+        out.update(obstacle_metrics(result))
     return out
+
+
+def run_obstacles(result: SimulationResult) -> tuple[list[Obstacle], float, float] | None:
+    """A run's obstacles, hull radius and margin (m) from ``metadata["obstacles"]``
+    (`auvctl.run.obstacle_metadata`, or a log's ``/obstacles``); None without."""
+    meta = (result.metadata or {}).get("obstacles")
+    if not meta:
+        return None
+    settings = [ObstacleSettings.model_validate(o) for o in meta["obstacles"]]
+    return obstacles_from(settings), float(meta["hull_radius"]), float(meta["margin"])
+
+
+def run_clearance(result: SimulationResult) -> np.ndarray:
+    """Signed clearance (m) of the hull sphere from each obstacle per row, (n, o)
+    (`auvctl.obstacles.clearance`; NaN on a row without a finite position)."""
+    obstacles, hull, _ = run_obstacles(result)
+    return clearance(obstacles, result.eta[:, :3], result.time, hull)
+
+
+def path_length(positions: np.ndarray) -> float:
+    """``sum_k |p(k) - p(k-1)|`` (m) over the finite rows of ``positions`` (n, 3)."""
+    p = positions[np.all(np.isfinite(positions), axis=1)]
+    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()) if len(p) > 1 else 0.0
+
+
+def stretches(rows: np.ndarray) -> list[slice]:
+    """The maximal runs of True in a (n,) bool array."""
+    edges = np.diff(np.concatenate(([0], rows.astype(np.int8), [0])))
+    return [slice(a, b) for a, b in zip(np.flatnonzero(edges == 1),
+                                        np.flatnonzero(edges == -1), strict=True)]
+
+
+def obstacle_metrics(result: SimulationResult) -> dict[str, Any]:
+    """The summary numbers of a run with obstacles (`summarize` adds them).
+
+    Parameters
+    ----------
+    result : SimulationResult
+        With ``metadata["obstacles"]`` (`run_obstacles`) and ``metadata["Ts"]``; the
+        obstacle series and the stuck events when the controller reported them.
+
+    Returns
+    -------
+    dict
+        - ``clearance_min``: the smallest signed clearance over rows and obstacles
+          (`run_clearance`), m; negative: contact. ``violation_margin``: ``margin -
+          clearance_min`` when positive, else 0, m.
+        - ``time_in_margin``: ``Ts`` times the rows with some clearance below the margin, s.
+        - ``slack_max``: the largest slack of the obstacle rows, m (NaN: not recorded).
+        - ``stall_time``: ``Ts`` times the rows with ``|nu[:3]|`` below `STALL_SPEED`
+          within `NEAR_CLEARANCE` of some obstacle, s; ``encounters``: the maximal
+          stretches of rows within `NEAR_CLEARANCE` of one obstacle (each obstacle's
+          counted apart); ``stall_time_encounter_max``: the stall time of the encounter
+          with the most, s.
+        - ``path_length``, ``path_length_reference``: `path_length` of ``eta[:, :3]`` and
+          of ``y^d``'s position, m; ``path_length_extra``: their difference, m.
+        - ``stuck_time``: ``Ts`` times the rows flagged stuck, s (NaN: not recorded);
+          ``stuck_events``: the stuck events; ``obstacle_status``: ``"stuck since t = ..
+          s: <the event's text>"`` when the last stuck event was not followed by an
+          unstuck one, else ``"clear"``.
+    """
+    _, _, margin = run_obstacles(result)
+    Ts = float(result.metadata["Ts"])
+    c = run_clearance(result)
+    nearest = np.min(c, axis=1) if c.shape[1] else np.full(result.n, np.inf)
+    finite = nearest[np.isfinite(nearest)]
+    out: dict[str, Any] = {"clearance_min": float(finite.min()) if finite.size else math.nan}
+    out["violation_margin"] = (max(0.0, margin - out["clearance_min"]) if finite.size
+                               else math.nan)
+    out["time_in_margin"] = Ts * int(np.count_nonzero(finite < margin))
+    slack = result.obstacle_slack
+    out["slack_max"] = (float(max(0.0, np.nanmax(slack))) if slack is not None and slack.size
+                        else math.nan)
+    slow = np.linalg.norm(result.nu[:, :3], axis=1) < STALL_SPEED  # NaN rows: False
+    near = c < NEAR_CLEARANCE
+    out["stall_time"] = Ts * int(np.count_nonzero(slow & near.any(axis=1)))
+    stalls = [int(np.count_nonzero(slow[run])) for i in range(c.shape[1])
+              for run in stretches(near[:, i])]
+    out["stall_time_encounter_max"] = Ts * max(stalls, default=0)
+    out["encounters"] = len(stalls)
+    out["path_length"] = path_length(result.eta[:, :3])
+    out["path_length_reference"] = path_length(result.desired[:, :3])
+    out["path_length_extra"] = out["path_length"] - out["path_length_reference"]
+    stuck = result.obstacle_stuck
+    out["stuck_time"] = Ts * int(np.count_nonzero(stuck)) if stuck is not None else math.nan
+    out.update(stuck_status(result))
+    return out
+
+
+def stuck_status(result: SimulationResult) -> dict[str, Any]:
+    """``stuck_events`` (their number) and ``obstacle_status`` (`obstacle_metrics`) from
+    the run's stuck and unstuck events."""
+    events = [e for e in result.events if e.kind in (STUCK_KIND, UNSTUCK_KIND)]
+    last = events[-1] if events else None
+    status = ("clear" if last is None or last.kind == UNSTUCK_KIND
+              else f"stuck since t = {last.time:g} s: {last.text}")
+    return {"stuck_events": sum(e.kind == STUCK_KIND for e in events),
+            "obstacle_status": status}
 
 
 def controller_bounds(result: SimulationResult) -> tuple[np.ndarray, np.ndarray]:
