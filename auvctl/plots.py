@@ -5,6 +5,9 @@ from a log) into matplotlib `Figure` objects, one per figure of the paper; `rend
 saves them as PNG, PDF or SVG files. Several runs overlay on the same axes, each labelled
 ``"<scenario_name> (<controller>)"`` from its metadata. Limits (``tau_max``,
 ``velocity_max``, the workspace box) are drawn as green dashed lines, as in the paper.
+A run with obstacles has them in the 3D and xy figures (the outline grown by the hull
+radius and the margin dashed; a moving one at its first and last position, an arrow
+between) and a figure of its clearance from each over time.
 
 Figures are built on `matplotlib.figure.Figure` directly (no pyplot, so no GUI backend and
 no global figure registry) inside a style context, so the caller's rcParams are untouched.
@@ -25,7 +28,7 @@ from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
-from matplotlib.patches import Rectangle
+from matplotlib.patches import Circle, Rectangle
 
 from auvctl.controller.settings import workspace_bounds
 from auvctl.kinematics import wrap_angle
@@ -43,6 +46,7 @@ FIGURES = (
     "fig9_xy",
     "fig10_estimate",
     "fig11_thrust",
+    "fig12_clearance",
 )
 #: Figures drawn only when a run has what they show (`build_figures` leaves them out else).
 OPTIONAL_FIGURES = {
@@ -50,6 +54,8 @@ OPTIONAL_FIGURES = {
     "fig10_estimate": lambda r: r.measured_eta is not None or r.estimated_eta is not None,
     # the thruster forces of a vehicle with thrusters, with their bounds and faults
     "fig11_thrust": lambda r: r.thrust is not None,
+    # the clearance from each obstacle of a run with obstacles
+    "fig12_clearance": lambda r: bool((r.metadata or {}).get("obstacles")),
 }
 #: File formats `render_figures` writes.
 FORMATS = ("png", "pdf", "svg")
@@ -85,6 +91,10 @@ ACTUAL_STYLE = {"linestyle": ":", "linewidth": 1.0}
 DESIRED_STYLE = {"linestyle": "--", "linewidth": 1.0}
 REACHABLE_STYLE = {"linestyle": ":", "linewidth": 1.6}
 DESIRED_COLOR = "0.15"
+OBSTACLE_COLOR = "0.35"
+INFLATED_STYLE = {"color": OBSTACLE_COLOR, "linestyle": "--", "linewidth": 0.8}
+#: the clearance figure's y axis stops at this many metres (far obstacles would flatten it)
+CLEARANCE_TOP = 6.0
 
 POSITION = ((r"$x$", "m"), (r"$y$", "m"), (r"$z$", "m"))
 ORIENTATION = ((r"$\phi$", "rad"), (r"$\theta$", "rad"), (r"$\psi$", "rad"))
@@ -309,7 +319,10 @@ def _fig_trajectory_3d(runs: list[_Run]) -> Figure:
         eta = r.result.eta
         ax.plot(eta[:, 0], eta[:, 1], eta[:, 2], color=r.color, label=r.label)
         _mark_ends(ax, r, eta[:, 0], eta[:, 1], eta[:, 2])
-    _min_span_3d(ax)
+    if _obstacles_3d(ax, runs):
+        ax.set_aspect("equal", adjustable="datalim")  # round spheres and cylinders
+    else:
+        _min_span_3d(ax)
     ax.set_xlabel("x (m, north)")
     ax.set_ylabel("y (m, east)")
     ax.set_zlabel("z (m, down; axis inverted)")
@@ -453,6 +466,9 @@ def _fig_xy(runs: list[_Run]) -> Figure:
         eta = r.result.eta
         ax.plot(eta[:, 0], eta[:, 1], color=r.color, label=r.label)
         _mark_ends(ax, r, eta[:, 0], eta[:, 1])
+    for obstacles, grow, (t0, t1) in _obstacle_sets(runs):
+        for i, o in enumerate(obstacles):
+            _obstacle_xy(ax, o, i, grow, t0, t1)
     ax.set_xlabel("x (m, north)")
     ax.set_ylabel("y (m, east)")
     ax.set_aspect("equal", adjustable="datalim")
@@ -545,6 +561,59 @@ def _plot_thruster(ax: Axes, r: _Run, i: int) -> None:
                   **FAULT_STYLE)
 
 
+def _fig_clearance(runs: list[_Run]) -> Figure:
+    """The signed clearance of the hull sphere from each obstacle over time, with the
+    margin (dashed) and contact (0, red); the stretches the controller flagged stuck
+    shaded."""
+    from auvctl.metrics import run_clearance, run_obstacles
+
+    fig, ax = _figure((8.0, 4.0))
+    shown = [r for r in runs if OPTIONAL_FIGURES["fig12_clearance"](r.result)]
+    palette = mpl.rcParams["axes.prop_cycle"].by_key()["color"]
+    linestyles = ("-", "--", "-.", ":")
+    top = 0.0
+    margins: list[float] = []
+    for r in shown:
+        obstacles, _, margin = run_obstacles(r.result)
+        c = run_clearance(r.result)
+        for i, o in enumerate(obstacles):
+            name = f"obstacles[{i}] ({o.shape})"
+            if len(shown) == 1:
+                ax.plot(r.result.time, c[:, i], color=palette[i % len(palette)], label=name)
+            else:
+                ax.plot(r.result.time, c[:, i], color=r.color,
+                        linestyle=linestyles[i % len(linestyles)], label=f"{r.label}: {name}")
+        finite = c[np.isfinite(c)]
+        top = max(top, float(finite.max()) if finite.size else 0.0, margin)
+        if margin not in margins:
+            margins.append(margin)
+        _shade_stuck(ax, r)
+    for m in margins:
+        ax.axhline(m, gid="margin", label="margin", **LIMIT_STYLE)
+    ax.axhline(0.0, gid="contact", label="contact", color="tab:red", linewidth=1.0)
+    ax.set_ylim(top=min(top * 1.05 + 0.1, max(CLEARANCE_TOP, 2.0 * max(margins))))
+    ax.set_xlabel(TIME_LABEL)
+    _ylabel(ax, "clearance", "m")
+    ax.set_title("Signed clearance, hull sphere to each obstacle's surface (negative: "
+                 "contact)")
+    ax.legend(loc="best", fontsize=8)
+    return fig
+
+
+def _shade_stuck(ax: Axes, r: _Run) -> None:
+    """Shade the rows a run's controller flagged stuck (one legend entry)."""
+    stuck = r.result.obstacle_stuck
+    if stuck is None or not np.any(stuck):
+        return
+    from auvctl.metrics import stretches
+
+    t = r.result.time
+    for run in stretches(np.asarray(stuck, dtype=bool)):
+        end = t[min(run.stop, len(t) - 1)]
+        ax.axvspan(t[run.start], end, color=r.color, alpha=0.15, gid="stuck",
+                   label=_once(ax, f"{r.label}: stuck"))
+
+
 _BUILDERS: dict[str, Callable[[list[_Run], list[float]], Figure]] = {
     "fig3_waves": lambda runs, _: _fig_waves(runs),
     "fig4_trajectory_3d": lambda runs, _: _fig_trajectory_3d(runs),
@@ -556,6 +625,7 @@ _BUILDERS: dict[str, Callable[[list[_Run], list[float]], Figure]] = {
     "fig9_xy": lambda runs, _: _fig_xy(runs),
     "fig10_estimate": lambda runs, _: _fig_estimate(runs),
     "fig11_thrust": lambda runs, _: _fig_thrust(runs),
+    "fig12_clearance": lambda runs, _: _fig_clearance(runs),
 }
 
 
@@ -609,6 +679,114 @@ def _workspace(result: SimulationResult) -> dict | None:
     if "workspace" in md:
         return md["workspace"] or None
     return _scenario_section(result, "workspace")
+
+
+def _obstacle_sets(runs: list[_Run]) -> list[tuple[list, float, tuple[float, float]]]:
+    """The distinct obstacle sets of the runs: ``(obstacles, hull_radius + margin, (t0,
+    t1))``, with the time span of the first run that has each (a moving obstacle is drawn
+    at both ends)."""
+    from auvctl.metrics import run_obstacles
+
+    seen: list[dict] = []
+    out = []
+    for r in runs:
+        meta = (r.result.metadata or {}).get("obstacles")
+        span = _time_span(r.result)
+        if not meta or meta in seen or span is None:
+            continue
+        seen.append(meta)
+        obstacles, hull, margin = run_obstacles(r.result)
+        out.append((obstacles, hull + margin, (span[0], span[1])))
+    return out
+
+
+def _obstacle_xy(ax: Axes, o, i: int, grow: float, t0: float, t1: float) -> None:
+    """Obstacle ``i`` in the xy plane: its disc (a sphere's at its centre's depth) and the
+    dashed outline grown by ``grow`` (m), at ``t0`` and, for a moving one, lighter at
+    ``t1`` with an arrow between the centres."""
+    times = (t0, t1) if o.moving else (t0,)
+    for j, t in enumerate(times):
+        c = o.center_at(t)[:2]
+        alpha = 0.35 if j == 0 else 0.15
+        ax.add_patch(Circle(c, o.radius, facecolor=OBSTACLE_COLOR, alpha=alpha,
+                            edgecolor=OBSTACLE_COLOR, gid="obstacle" if j == 0 else
+                            "obstacle_end", label=_once(ax, "obstacle")))
+        ax.add_patch(Circle(c, o.radius + grow, fill=False, gid="obstacle_inflated",
+                            label=_once(ax, "obstacle + hull radius + margin"),
+                            **INFLATED_STYLE))
+    c0 = o.center_at(t0)[:2]
+    ax.annotate(f"{i}", c0, ha="center", va="center", fontsize=8, gid="obstacle_index")
+    if o.moving:
+        arrow = ax.annotate("", o.center_at(t1)[:2], c0,
+                            arrowprops={"arrowstyle": "->", "color": OBSTACLE_COLOR})
+        arrow.set_gid("obstacle_motion")
+
+
+def _obstacles_3d(ax: Axes, runs: list[_Run]) -> bool:
+    """The obstacles in the 3D figure: a sphere as a wireframe with its grown outline's
+    equator dashed, a cylinder as a vertical wireframe (an unbounded one over the
+    drawing's depths) with its grown outline's rims dashed; a moving one at both ends of
+    the run (the later lighter) with its centre's path dotted. Whether there were any."""
+    z_lo, z_hi = _depth_span(runs)
+    sets = _obstacle_sets(runs)
+    for obstacles, grow, (t0, t1) in sets:
+        for o in obstacles:
+            for j, t in enumerate((t0, t1) if o.moving else (t0,)):
+                alpha = 0.6 if j == 0 else 0.25
+                c = o.center_at(t)
+                if o.shape == "sphere":
+                    _sphere_3d(ax, c, o.radius, grow, alpha)
+                else:
+                    dz = t * o.velocity[2]
+                    top = o.z_range[0] + dz if np.isfinite(o.z_range[0]) else z_lo
+                    bottom = o.z_range[1] + dz if np.isfinite(o.z_range[1]) else z_hi
+                    _cylinder_3d(ax, c, o.radius, grow, top, bottom, alpha)
+            if o.moving:
+                path = o.center_at(np.array([t0, t1]))
+                ax.plot(path[:, 0], path[:, 1], path[:, 2], color=OBSTACLE_COLOR,
+                        linestyle=":", marker=">", markevery=[1], gid="obstacle_motion",
+                        label="_nolegend_")
+    return bool(sets)
+
+
+def _depth_span(runs: list[_Run]) -> tuple[float, float]:
+    """The depths (m) the runs' paths and references cover, 1 m more at each end."""
+    z = np.concatenate([np.r_[r.result.eta[:, 2], r.result.desired[:, 2]] for r in runs])
+    z = z[np.isfinite(z)]
+    return (float(z.min()) - 1.0, float(z.max()) + 1.0) if z.size else (-1.0, 1.0)
+
+
+def _sphere_3d(ax: Axes, c: np.ndarray, radius: float, grow: float, alpha: float) -> None:
+    u, v = np.meshgrid(np.linspace(0, 2 * np.pi, 17), np.linspace(0, np.pi, 9))
+    ax.plot_wireframe(c[0] + radius * np.cos(u) * np.sin(v),
+                      c[1] + radius * np.sin(u) * np.sin(v), c[2] + radius * np.cos(v),
+                      color=OBSTACLE_COLOR, linewidth=0.5, alpha=alpha, gid="obstacle",
+                      label=_once(ax, "obstacle"))
+    a = np.linspace(0, 2 * np.pi, 61)
+    R = radius + grow
+    ax.plot(c[0] + R * np.cos(a), c[1] + R * np.sin(a), np.full_like(a, c[2]),
+            gid="obstacle_inflated", alpha=alpha,
+            label=_once(ax, "obstacle + hull radius + margin"), **INFLATED_STYLE)
+
+
+def _cylinder_3d(ax: Axes, c: np.ndarray, radius: float, grow: float, top: float,
+                 bottom: float, alpha: float) -> None:
+    a, z = np.meshgrid(np.linspace(0, 2 * np.pi, 17), np.linspace(top, bottom, 5))
+    ax.plot_wireframe(c[0] + radius * np.cos(a), c[1] + radius * np.sin(a), z,
+                      color=OBSTACLE_COLOR, linewidth=0.5, alpha=alpha, gid="obstacle",
+                      label=_once(ax, "obstacle"))
+    a = np.linspace(0, 2 * np.pi, 61)
+    R = radius + grow
+    for zr in (top, bottom):
+        ax.plot(c[0] + R * np.cos(a), c[1] + R * np.sin(a), np.full_like(a, zr),
+                gid="obstacle_inflated", alpha=alpha,
+                label=_once(ax, "obstacle + hull radius + margin"), **INFLATED_STYLE)
+
+
+def _once(ax: Axes, label: str) -> str:
+    """``label`` the first time an artist of the axes carries it, ``"_nolegend_"`` after."""
+    have = {a.get_label() for a in (*ax.lines, *ax.patches, *ax.collections)}
+    return "_nolegend_" if label in have else label
 
 
 def _same_workspace(a: dict, b: dict) -> bool:
