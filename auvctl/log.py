@@ -570,17 +570,10 @@ def _read(f: h5py.File, path: Path) -> SimulationResult:
     obstacles = ({field: get(p) for p, (field, *_rest) in _OBSTACLE_SERIES.items()}
                  if "obstacles/slots" in f else {})
 
-    for name, arr in [*arrays.items(), ("step_time", step_time), ("dnu", dnu),
-                      ("degraded", degraded), *thrust.items(), *obstacles.items(),
-                      *([("tau_clipped", tau_clipped)] if tau_clipped is not None else [])]:
-        if arr.shape[:1] != (n,):
-            raise _bad(path, f"damaged log: {name} has {arr.shape[:1]} rows, /time has {n}")
-    for qp, d in solver.items():
-        for key, arr in d.items():
-            if arr.shape != (n,):
-                raise _bad(path, f"damaged log: solver/{qp}/{key} has shape {arr.shape}, "
-                                 f"expected ({n},)")
-
+    _check_rows(path, n, [*arrays.items(), ("step_time", step_time), ("dnu", dnu),
+                          ("degraded", degraded), *thrust.items(), *obstacles.items(),
+                          *([("tau_clipped", tau_clipped)] if tau_clipped is not None
+                            else [])], solver)
     res = SimulationResult(
         time=time, **{k: np.asarray(v, dtype=float) for k, v in arrays.items()},
         step_time=np.asarray(step_time, dtype=float), solver=solver, dnu=dnu,
@@ -592,6 +585,19 @@ def _read(f: h5py.File, path: Path) -> SimulationResult:
     res.metadata["thrusters"] = _read_thruster_table(f, path) if thrust else None
     res.metadata["obstacles"] = _read_obstacle_table(f, path)
     return res
+
+
+def _check_rows(path: Path, n: int, series: list[tuple[str, np.ndarray]],
+                solver: dict[str, dict[str, np.ndarray]]) -> None:
+    """Every series has ``n`` rows (those of ``/time``), every solver record shape (n,)."""
+    for name, arr in series:
+        if arr.shape[:1] != (n,):
+            raise _bad(path, f"damaged log: {name} has {arr.shape[:1]} rows, /time has {n}")
+    for qp, d in solver.items():
+        for key, arr in d.items():
+            if arr.shape != (n,):
+                raise _bad(path, f"damaged log: solver/{qp}/{key} has shape {arr.shape}, "
+                                 f"expected ({n},)")
 
 
 def _obstacle_series(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

@@ -110,7 +110,7 @@ LABELS: dict[str, str] = {
     "path_length_extra": "  extra path length (path - reference)",
     "stuck_time": "time flagged stuck at an obstacle",
     "stuck_events": "stuck events",
-    "obstacle_status": "among the obstacles, at the end",
+    "obstacle_status": "obstacles: status at the end",
     "violation_thrust": "largest violation of the thruster bounds the controller had",
     "thrust_saturated": "share of steps with a thruster at a bound",
     "thrust_energy": "sum of |F_i(k)| Ts over thrusters and steps",

@@ -96,13 +96,20 @@ ROBUSTNESS_METRICS = (
 #: the metrics of a vehicle with thrusters that follow `ROBUSTNESS_METRICS` (its input's
 #: bounds are the thrusters', `auvctl.metrics.thruster_metrics`)
 THRUSTER_ROBUSTNESS_METRICS = ("violation_thrust", "thrust_saturated")
+#: the metrics of a run with obstacles that follow those (`auvctl.metrics.obstacle_metrics`)
+OBSTACLE_ROBUSTNESS_METRICS = ("violation_margin", "time_in_margin", "stall_time",
+                               "path_length_extra", "stuck_time")
 
 
 def robustness_metrics(rows: Sequence[RunRow]) -> tuple[str, ...]:
     """The metrics of `robustness.png` and of the table for these runs: `ROBUSTNESS_METRICS`,
-    and `THRUSTER_ROBUSTNESS_METRICS` when some run has them (a vehicle with thrusters)."""
-    have = any(k in r.metrics for r in rows if r.metrics for k in THRUSTER_ROBUSTNESS_METRICS)
-    return ROBUSTNESS_METRICS + (THRUSTER_ROBUSTNESS_METRICS if have else ())
+    `THRUSTER_ROBUSTNESS_METRICS` when some run has them (a vehicle with thrusters) and
+    `OBSTACLE_ROBUSTNESS_METRICS` when some run has them (obstacles)."""
+    out = ROBUSTNESS_METRICS
+    for extra in (THRUSTER_ROBUSTNESS_METRICS, OBSTACLE_ROBUSTNESS_METRICS):
+        if any(k in r.metrics for r in rows if r.metrics for k in extra):
+            out += extra
+    return out
 
 
 def acceptance_bounds(scenario: Scenario) -> dict[str, float]:

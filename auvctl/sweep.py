@@ -275,6 +275,8 @@ PLOT_METRICS = (
     "violation_workspace", "fallbacks", "step_time_median",
     # a vehicle with thrusters (auvctl.metrics.thruster_metrics)
     "violation_thrust", "thrust_saturated", "thrust_energy",
+    # a run with obstacles (auvctl.metrics.obstacle_metrics)
+    "clearance_min", "time_in_margin", "stall_time", "path_length_extra",
 )
 
 

@@ -5,15 +5,18 @@ events, the figures rendered to files, and a short closed-loop pass of a pillar
 
 from __future__ import annotations
 
+import copy
+
 import h5py
 import numpy as np
 import pytest
+from test_obstacles import PILLAR as LONG_PILLAR
 
 from auvctl.log import read_log, write_log
 from auvctl.metrics import obstacle_metrics, summarize
 from auvctl.obstacles import ObstacleStep
 from auvctl.run import obstacle_metadata, run_scenario
-from auvctl.scenario import scenario_from_text
+from auvctl.scenario import scenario_from_dict, scenario_from_text
 from auvctl.simulator import (
     OBSTACLE_FIELDS,
     STUCK_KIND,
@@ -25,31 +28,19 @@ from auvctl.vehicle import load_vehicle
 
 #: a sphere 2 m off the line y = 0 at x = 10, a pillar 2.5 m off it at x = 16, and a cut
 #: pillar 10 m off it that moves along x (the Naminow-D: hull 1.4 m; margin 0.3 m)
-SCENE = """
-name = "synthetic pass"
-[simulation]
-duration = 46.0
-[reference]
-type = "waypoints"
-points = [[0.0, 0.0, 0.0], [18.0, 0.0, 0.0]]
-speed = 0.5
-[solver]
-preset = "fast"
-[[obstacles]]
-shape = "sphere"
-center = [10.0, 2.0, 0.0]
-radius = 0.5
-[[obstacles]]
-shape = "cylinder"
-center = [16.0, -2.5]
-radius = 0.5
-[[obstacles]]
-shape = "cylinder"
-center = [5.0, -10.0]
-radius = 1.0
-velocity = [0.1, 0.0, 0.0]
-z_range = [-2.0, 3.0]
-"""
+SCENE = {
+    "name": "synthetic pass",
+    "simulation": {"duration": 46.0},
+    "reference": {"type": "waypoints", "points": [[0.0, 0.0, 0.0], [18.0, 0.0, 0.0]],
+                  "speed": 0.5},
+    "solver": {"preset": "fast"},
+    "obstacles": [
+        {"shape": "sphere", "center": [10.0, 2.0, 0.0], "radius": 0.5},
+        {"shape": "cylinder", "center": [16.0, -2.5], "radius": 0.5},
+        {"shape": "cylinder", "center": [5.0, -10.0], "radius": 1.0,
+         "velocity": [0.1, 0.0, 0.0], "z_range": [-2.0, 3.0]},
+    ],
+}
 TS = 0.1
 #: the rows of the synthetic pass: along x at 0.05 m a row (0.5 m/s), stopped at x = 9 m
 #: on rows 181..220 and at x = 17 m on rows 381..400; the controller flags it stuck on
@@ -69,7 +60,10 @@ def _x() -> np.ndarray:
 
 def _synthetic(obstacles: bool = True) -> SimulationResult:
     """The pass, with its obstacle series recorded step by step as the simulator does."""
-    loaded = scenario_from_text(SCENE if obstacles else SCENE.split("[[obstacles]]")[0])
+    data = copy.deepcopy(SCENE)
+    if not obstacles:
+        del data["obstacles"]
+    loaded = scenario_from_dict(data, "test")
     s = loaded.scenario
     res = SimulationResult.allocate(N_ROWS, 2, ("mpc",))
     res.time = TS * np.arange(N_ROWS)
@@ -247,25 +241,13 @@ def test_auvctl_plot_of_a_saved_log(tmp_path):
 
 
 #: the pillar of tests/test_obstacles.py, nearer the start and passed in 50 s
-PILLAR = """
-name = "pillar"
-[simulation]
-duration = 50.0
-[reference]
-type = "waypoints"
-points = [[0.0, 0.0, 0.0], [20.0, 0.0, 0.0]]
-speed = 0.25
-[solver]
-preset = "fast"
-[[obstacles]]
-shape = "cylinder"
-center = [6.0, 0.5]
-radius = 0.5
-"""
+PILLAR = (LONG_PILLAR.replace("duration = 120.0", "duration = 50.0")
+          .replace("center = [10.0, 0.5]", "center = [6.0, 0.5]"))
 
 
 @pytest.mark.closed_loop
 def test_a_pillar_run_logs_its_obstacles_and_summarises_them(tmp_path):
+    assert "duration = 50.0" in PILLAR and "[6.0, 0.5]" in PILLAR
     res = run_scenario(scenario_from_text(PILLAR))
     assert res.complete
     assert res.obstacle_slots.shape == (res.n, 4)

@@ -43,7 +43,8 @@ HELP = paragraphs(
     "Draw the paper's figures (Figs. 3-9) from one or more logs.",
     "Several logs overlay on the same axes (proposed against baseline, Test 1 against "
     "Test 2). Writes trajectory, errors, inputs, velocities, predicted Δν, profiles, "
-    "xy-plane and wave figures.",
+    "xy-plane and wave figures; for a run with obstacles they are drawn in the trajectory "
+    "and xy-plane figures, and a clearance figure is added.",
 )
 EPILOG = (
     "[bold]Examples[/]\n\n"
