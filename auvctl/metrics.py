@@ -346,8 +346,9 @@ def obstacle_metrics(result: SimulationResult) -> dict[str, Any]:
           of ``y^d``'s position, m; ``path_length_extra``: their difference, m.
         - ``stuck_time``: ``Ts`` times the rows flagged stuck, s (NaN: not recorded);
           ``stuck_events``: the stuck events; ``obstacle_status``: ``"stuck since t = ..
-          s: <the event's text>"`` when the last stuck event was not followed by an
-          unstuck one, else ``"clear"``.
+          s"`` when the last stuck event was not followed by an unstuck one, else
+          ``"clear"``; ``stuck_reason``: that event's text (``""`` when clear; in the
+          summary's dict and CSV, not its table: the CLI prints the events below it).
     """
     _, _, margin = run_obstacles(result)
     Ts = float(result.metadata["Ts"])
@@ -378,14 +379,14 @@ def obstacle_metrics(result: SimulationResult) -> dict[str, Any]:
 
 
 def stuck_status(result: SimulationResult) -> dict[str, Any]:
-    """``stuck_events`` (their number) and ``obstacle_status`` (`obstacle_metrics`) from
-    the run's stuck and unstuck events."""
+    """``stuck_events``, ``obstacle_status`` and ``stuck_reason`` (`obstacle_metrics`)
+    from the run's stuck and unstuck events."""
     events = [e for e in result.events if e.kind in (STUCK_KIND, UNSTUCK_KIND)]
     last = events[-1] if events else None
-    status = ("clear" if last is None or last.kind == UNSTUCK_KIND
-              else f"stuck since t = {last.time:g} s: {last.text}")
+    stuck = last is not None and last.kind == STUCK_KIND
     return {"stuck_events": sum(e.kind == STUCK_KIND for e in events),
-            "obstacle_status": status}
+            "obstacle_status": f"stuck since t = {last.time:g} s" if stuck else "clear",
+            "stuck_reason": last.text if stuck else ""}
 
 
 def controller_bounds(result: SimulationResult) -> tuple[np.ndarray, np.ndarray]:

@@ -13,7 +13,7 @@ import pytest
 from test_obstacles import PILLAR as LONG_PILLAR
 
 from auvctl.log import read_log, write_log
-from auvctl.metrics import obstacle_metrics, summarize
+from auvctl.metrics import obstacle_metrics, summarize, summary_rows
 from auvctl.obstacles import ObstacleStep
 from auvctl.run import obstacle_metadata, run_scenario
 from auvctl.scenario import scenario_from_dict, scenario_from_text
@@ -109,7 +109,13 @@ def test_metrics_of_a_pass_by_hand():
     # stuck on rows 191..220 and 390..460
     assert m["stuck_time"] == pytest.approx((30 + 71) * TS)
     assert m["stuck_events"] == 2
-    assert m["obstacle_status"] == "stuck since t = 39 s: pinned"
+    assert m["obstacle_status"] == "stuck since t = 39 s"
+    assert m["stuck_reason"] == "pinned"
+    # the table shows the status; the reason follows it as the event's line
+    rows = {label: value for label, value, _ in summary_rows(summarize(_synthetic()))}
+    assert rows["obstacles: status at the end"] == "stuck since t = 39 s"
+    assert rows["smallest clearance, hull sphere to an obstacle's surface"] == "0.1"
+    assert "pinned" not in rows.values()
 
 
 def test_stuck_events_say_why():
@@ -124,7 +130,8 @@ def test_stuck_events_say_why():
     assert res.events[2].text == "pinned"
     # freed again at the end: the status is clear
     res.events.append(type(res.events[0])(45.0, UNSTUCK_KIND, "free"))
-    assert obstacle_metrics(res)["obstacle_status"] == "clear"
+    m = obstacle_metrics(res)
+    assert (m["obstacle_status"], m["stuck_reason"]) == ("clear", "")
 
 
 def test_truncate_keeps_the_obstacle_rows_and_events():
