@@ -97,18 +97,20 @@ ROBUSTNESS_METRICS = (
 #: the metrics of a vehicle with thrusters that follow `ROBUSTNESS_METRICS` (its input's
 #: bounds are the thrusters', `auvctl.metrics.thruster_metrics`)
 THRUSTER_ROBUSTNESS_METRICS = ("violation_thrust", "thrust_saturated")
-#: the obstacle metrics (`auvctl.metrics.summarize` of a run among obstacles) that follow,
-#: each when some run has it: the smallest signed clearance (m), the time inside the
-#: margin (s), the largest slack (m), the time stalled at an obstacle (s), the path's
-#: length beyond the reference's (m)
-OBSTACLE_METRICS = ("min_clearance", "time_in_margin", "max_slack", "stall_time",
-                    "extra_path")
+#: the obstacle metrics (`auvctl.metrics.obstacle_metrics`) that follow, each when some
+#: run has it: the smallest signed clearance (m), the time inside the margin (s), the
+#: largest slack (m), the longest stall of an encounter (s), the path's length beyond
+#: the reference's (m), the time stuck (s)
+OBSTACLE_METRICS = ("clearance_min", "time_in_margin", "slack_max",
+                    "stall_time_encounter_max", "path_length_extra", "stuck_time")
+#: the smallest signed clearance: the metric whose worst is its smallest
+CLEARANCE_METRIC = "clearance_min"
 #: metrics for which smaller is worse (their worst is the smallest)
-SMALLER_IS_WORSE = frozenset({"min_clearance"})
-#: the summary's end status of a run among obstacles, and the value of a run that stalled
-STATUS_METRIC, STUCK = "status", "stuck"
-#: where the summary may say why a run is stuck, the first present
-REASON_METRICS = ("stuck_reason", "status_reason", "reason")
+SMALLER_IS_WORSE = frozenset({CLEARANCE_METRIC})
+#: the summary's end status of a run among obstacles, and how a stuck one's begins
+STATUS_METRIC, STUCK = "obstacle_status", "stuck"
+#: where the summary says why a run is stuck
+REASON_METRICS = ("stuck_reason",)
 
 
 def metric_value(metrics: dict[str, Any], name: str) -> Any:
@@ -581,12 +583,13 @@ class VariantStats:
         Metric to its median and worst value over the runs that completed: the largest,
         the smallest for `SMALLER_IS_WORSE` (NaN when none has a number).
     cleared : int
-        Runs with a ``min_clearance`` (among obstacles; 0 without the metric).
+        Runs with a ``clearance_min`` (among obstacles; 0 without the metric).
     contact : int
-        Of those, the runs whose ``min_clearance`` is 0 or less: the hull touched an
+        Of those, the runs whose ``clearance_min`` is 0 or less: the hull touched an
         obstacle.
     stuck : list of (str, str)
-        ``(log stem, reason)`` of every run whose summary's ``status`` is ``"stuck"``.
+        ``(log stem, reason)`` of every run whose summary's ``obstacle_status`` is
+        ``"stuck since ..."``: it ended stuck.
     """
 
     variant: str
@@ -611,10 +614,11 @@ def _values(rows: Sequence[RunRow], metric: str) -> list[float]:
 
 
 def _stuck(rows: Sequence[RunRow]) -> list[tuple[str, str]]:
-    """``(log stem, reason)`` of the runs whose summary ends ``"stuck"``."""
+    """``(log stem, reason)`` of the runs that ended stuck."""
     out = []
     for r in rows:
-        if r.status in _NOT_RUN or metric_value(r.metrics, STATUS_METRIC) != STUCK:
+        status = metric_value(r.metrics, STATUS_METRIC)
+        if r.status in _NOT_RUN or not str(status).startswith(STUCK):
             continue
         why = next((str(v) for k in REASON_METRICS
                     if (v := metric_value(r.metrics, k)) not in (None, "")), "")
@@ -629,7 +633,7 @@ def variant_stats(rows: Sequence[RunRow], variants: Sequence[str],
     out = []
     for variant in variants:
         mine = [r for r in rows if r.variant == variant and r.status != REJECTED]
-        clearance = _values(mine, "min_clearance")
+        clearance = _values(mine, CLEARANCE_METRIC)
         stats = VariantStats(variant=variant, runs=len(mine),
                              failed=sum(r.status == FAILED for r in mine),
                              successes=sum(succeeded(r, bounds) for r in mine),

@@ -187,16 +187,16 @@ def _row(stem: str, **metrics) -> RunRow:
 
 
 def test_the_study_counts_contact_and_stuck_runs_and_skips_missing_metrics():
-    rows = [_row("draw000", min_clearance=0.31, status="docked"),
-            _row("draw001", min_clearance=-0.02, status="stuck",
+    rows = [_row("draw000", clearance_min=0.31, obstacle_status="clear"),
+            _row("draw001", clearance_min=-0.02, obstacle_status="stuck since t = 30 s",
                  stuck_reason="slow against obstacles[2] for 20 s"),
-            _row("draw002", min_clearance=0.0, status="stuck")]
-    (s,) = variant_stats(rows, ["scenario"], {}, ("min_clearance", "max_slack"))
+            _row("draw002", clearance_min=0.0, obstacle_status="stuck since t = 41 s")]
+    (s,) = variant_stats(rows, ["scenario"], {}, ("clearance_min", "slack_max"))
     assert (s.cleared, s.contact) == (3, 2)
     assert s.stuck == [("draw001", "slow against obstacles[2] for 20 s"), ("draw002", "")]
-    assert s.worst["min_clearance"] == -0.02  # smaller is worse
-    assert math.isnan(s.median["max_slack"])  # no run has it: the table leaves it out
-    (s,) = variant_stats([_row("draw000")], ["scenario"], {}, ("min_clearance",))
+    assert s.worst["clearance_min"] == -0.02  # smaller is worse
+    assert math.isnan(s.median["slack_max"])  # no run has it: the table leaves it out
+    (s,) = variant_stats([_row("draw000")], ["scenario"], {}, ("clearance_min",))
     assert (s.cleared, s.contact, s.stuck) == (0, 0, [])
 
 

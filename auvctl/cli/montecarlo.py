@@ -156,7 +156,7 @@ def _print_montecarlo(res: Any) -> None:
                   caption="success: the run completed and docked within the bounds of "
                   "every docking error; median and worst over the completed runs"
                   + ("; the worst min clearance is the smallest"
-                     if "min_clearance" in res.stats[0].median else ""),
+                     if "clearance_min" in res.stats[0].median else ""),
                   caption_justify="left")
     table.add_column("metric")
     table.add_column("unit")
