@@ -33,8 +33,13 @@ AT_BOUND_TOL = 1e-4
 #: within this clearance of an obstacle the vehicle is "near" it: an encounter is a
 #: maximal stretch of rows near one obstacle, m
 NEAR_CLEARANCE = 1.5
-#: below this speed ``|nu[:3]|`` the vehicle "stalls" (near an obstacle), m/s
+#: below this speed ``|nu[:3]|`` the vehicle "stalls" (near an obstacle, away from its
+#: reference: farther than `STALL_LAG` from ``y^d``; at rest on it, it has arrived), m/s
 STALL_SPEED = 0.1
+STALL_LAG = 0.1
+#: the rows keep the hull at the margin to solver accuracy: "inside the margin" is more
+#: than this inside it, m
+MARGIN_TOL = 1e-3
 
 _POS = ETA_COLUMNS[:3]
 _DOF = ETA_COLUMNS
@@ -67,6 +72,7 @@ UNITS: dict[str, str] = {
     "path_length": "m",
     "path_length_reference": "m",
     "path_length_extra": "m",
+    "path_length_extra_share": "",
     "stuck_time": "s",
     "stuck_events": "",
     "obstacle_status": "",
@@ -99,15 +105,16 @@ LABELS: dict[str, str] = {
     "violation_workspace": "largest distance of the position outside the workspace",
     "clearance_min": "smallest clearance, hull sphere to an obstacle's surface",
     "violation_margin": "largest intrusion into the margin (margin - clearance)",
-    "time_in_margin": "time with a clearance below the margin",
+    "time_in_margin": f"time more than {MARGIN_TOL * 1e3:g} mm inside the margin",
     "slack_max": "largest slack of the obstacle rows",
     "stall_time": f"time below {STALL_SPEED:g} m/s within {NEAR_CLEARANCE:g} m of an "
-                  "obstacle",
+                  f"obstacle, {STALL_LAG:g} m or more from y^d",
     "stall_time_encounter_max": "  the most in one encounter",
     "encounters": f"encounters (stretches within {NEAR_CLEARANCE:g} m of an obstacle)",
     "path_length": "path length",
     "path_length_reference": "  the reference's (y^d)",
     "path_length_extra": "  extra path length (path - reference)",
+    "path_length_extra_share": "  extra path length, share of the reference's",
     "stuck_time": "time flagged stuck at an obstacle",
     "stuck_events": "stuck events",
     "obstacle_status": "obstacles: status at the end",
@@ -335,15 +342,18 @@ def obstacle_metrics(result: SimulationResult) -> dict[str, Any]:
         - ``clearance_min``: the smallest signed clearance over rows and obstacles
           (`run_clearance`), m; negative: contact. ``violation_margin``: ``margin -
           clearance_min`` when positive, else 0, m.
-        - ``time_in_margin``: ``Ts`` times the rows with some clearance below the margin, s.
+        - ``time_in_margin``: ``Ts`` times the rows with some clearance more than
+          `MARGIN_TOL` below the margin, s.
         - ``slack_max``: the largest slack of the obstacle rows, m (NaN: not recorded).
         - ``stall_time``: ``Ts`` times the rows with ``|nu[:3]|`` below `STALL_SPEED`
-          within `NEAR_CLEARANCE` of some obstacle, s; ``encounters``: the maximal
+          within `NEAR_CLEARANCE` of some obstacle and at least `STALL_LAG` from ``y^d``'s
+          position, s; ``encounters``: the maximal
           stretches of rows within `NEAR_CLEARANCE` of one obstacle (each obstacle's
           counted apart); ``stall_time_encounter_max``: the stall time of the encounter
           with the most, s.
         - ``path_length``, ``path_length_reference``: `path_length` of ``eta[:, :3]`` and
-          of ``y^d``'s position, m; ``path_length_extra``: their difference, m.
+          of ``y^d``'s position, m; ``path_length_extra``: their difference, m;
+          ``path_length_extra_share``: that over the reference's.
         - ``stuck_time``: ``Ts`` times the rows flagged stuck, s (NaN: not recorded);
           ``stuck_events``: the stuck events; ``obstacle_status``: ``"stuck since t = ..
           s"`` when the last stuck event was not followed by an unstuck one, else
@@ -358,11 +368,13 @@ def obstacle_metrics(result: SimulationResult) -> dict[str, Any]:
     out: dict[str, Any] = {"clearance_min": float(finite.min()) if finite.size else math.nan}
     out["violation_margin"] = (max(0.0, margin - out["clearance_min"]) if finite.size
                                else math.nan)
-    out["time_in_margin"] = Ts * int(np.count_nonzero(finite < margin))
+    out["time_in_margin"] = Ts * int(np.count_nonzero(finite < margin - MARGIN_TOL))
     slack = result.obstacle_slack
     out["slack_max"] = (float(max(0.0, np.nanmax(slack))) if slack is not None and slack.size
                         else math.nan)
-    slow = np.linalg.norm(result.nu[:, :3], axis=1) < STALL_SPEED  # NaN rows: False
+    lag = np.linalg.norm(result.desired[:, :3] - result.eta[:, :3], axis=1)
+    slow = ((np.linalg.norm(result.nu[:, :3], axis=1) < STALL_SPEED)  # NaN rows: False
+            & (lag >= STALL_LAG))
     near = c < NEAR_CLEARANCE
     out["stall_time"] = Ts * int(np.count_nonzero(slow & near.any(axis=1)))
     stalls = [int(np.count_nonzero(slow[run])) for i in range(c.shape[1])
@@ -372,6 +384,8 @@ def obstacle_metrics(result: SimulationResult) -> dict[str, Any]:
     out["path_length"] = path_length(result.eta[:, :3])
     out["path_length_reference"] = path_length(result.desired[:, :3])
     out["path_length_extra"] = out["path_length"] - out["path_length_reference"]
+    ref = out["path_length_reference"]
+    out["path_length_extra_share"] = out["path_length_extra"] / ref if ref > 0 else math.nan
     stuck = result.obstacle_stuck
     out["stuck_time"] = Ts * int(np.count_nonzero(stuck)) if stuck is not None else math.nan
     out.update(stuck_status(result))

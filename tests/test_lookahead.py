@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from auvctl.controller.lookahead import LookAhead, StuckMonitor
+from auvctl.metrics import summarize
 from auvctl.obstacles import Obstacle, clearance, obstacles_from
 from auvctl.run import run_scenario
 from auvctl.scenario import load_scenario, scenario_from_text
@@ -130,23 +131,16 @@ def test_a_dead_end_ends_stuck_at_the_margin_without_contact():
 
 
 def _goals(name: str) -> dict:
+    """The run's summary (`auvctl.metrics.summarize`, the obstacle metrics checked by hand
+    in tests/test_obstacle_log.py) and its docking error at the end."""
     loaded = load_scenario(f"scenarios/{name}.toml", ['solver.preset="fast"'])
     res = run_scenario(loaded)
-    Ts = loaded.scenario.simulation.Ts
-    c = _clearance(loaded, res)
-    speed = np.linalg.norm(np.diff(res.eta[:, :3], axis=0), axis=1) / Ts
-    worst = 0.0  # the longest stall of an encounter (a stretch within 1.5 m of one)
-    for i in range(c.shape[1]):
-        near = np.r_[False, c[:-1, i] < 1.5, False]
-        edges = np.flatnonzero(np.diff(near.astype(int)))
-        for a, b in zip(edges[::2], edges[1::2], strict=True):
-            worst = max(worst, np.count_nonzero(speed[a:b] < 0.1) * Ts)
-    path = speed.sum() * Ts
-    ref = np.linalg.norm(np.diff(res.desired[:, :3], axis=0), axis=1).sum()
+    m = summarize(res)
     err = res.eta[-1] - res.desired[-1]
-    return {"clearance": c.min(), "stall": worst, "extra": path / ref - 1.0,
-            "dock_m": np.linalg.norm(err[:3]), "dock_rad": np.abs(err[3:]).max(),
-            "fallback": res.fallback_steps() / res.n, "complete": res.complete}
+    return {"clearance": m["clearance_min"], "stall": m["stall_time_encounter_max"],
+            "extra": m["path_length_extra_share"], "dock_m": np.linalg.norm(err[:3]),
+            "dock_rad": np.abs(err[3:]).max(), "fallback": res.fallback_steps() / res.n,
+            "complete": res.complete, "stuck": m["obstacle_status"]}
 
 
 @pytest.mark.closed_loop
@@ -160,3 +154,4 @@ def test_shipped_scenarios_among_obstacles_meet_their_goals(name, least, extra):
     assert 0.0 < g["extra"] <= extra
     assert g["dock_m"] <= 1e-3 and g["dock_rad"] <= 2e-3
     assert g["fallback"] <= 1e-3
+    assert g["stuck"] == "clear"

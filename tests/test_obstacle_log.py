@@ -99,10 +99,12 @@ def test_metrics_of_a_pass_by_hand():
     assert m["time_in_margin"] == pytest.approx(37 * TS)
     assert m["slack_max"] == 0.02
     # within 1.5 m: |x - 10| < 2.75 (the sphere), |x - 16| < 2.30 (the pillar); the
-    # moving pillar stays 7.6 m off. The stops: 40 rows at 9 m, 20 at 17 m
+    # moving pillar stays 7.6 m off. The stops: 40 rows at 9 m, 20 at 17 m; a stall is
+    # 0.1 m or more from y^d, which moves on 0.05 m a row: at 9 m the first two rows are
+    # 0.05 m and 0.1 m (less rounding) from it, so 38 rows count there
     assert m["encounters"] == 2
-    assert m["stall_time"] == pytest.approx(60 * TS)
-    assert m["stall_time_encounter_max"] == pytest.approx(40 * TS)
+    assert m["stall_time"] == pytest.approx(58 * TS)
+    assert m["stall_time_encounter_max"] == pytest.approx(38 * TS)
     assert m["path_length"] == pytest.approx(20.0)
     assert m["path_length_reference"] == pytest.approx(18.0)
     assert m["path_length_extra"] == pytest.approx(2.0)
