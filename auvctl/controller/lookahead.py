@@ -121,8 +121,8 @@ class LookAhead:
             hit = self._first_in_the_way(t, p, target)
             if hit is None:
                 break
-            blocking.add(hit)
-            target = self._detour(t, p, target, hit)
+            target, members = self._detour(t, p, target, hit)
+            blocking.update(members)
         self._end_encounters(t, p, blocking)
         if not blocking and target is goal:
             return goal.copy()
@@ -192,24 +192,60 @@ class LookAhead:
                 best, first = i, lam
         return best
 
-    def _detour(self, t: float, p: Array, g: Array, i: int) -> Array:
-        """The aim round obstacle ``i``: along the tangent on the encounter's side."""
-        o = self.obstacles[i]
+    def _cluster(self, t: float, i: int) -> list[int]:
+        """Obstacle ``i`` and every obstacle whose detour circle overlaps its, in a chain
+        (horizontally when either is a cylinder): passed round as one."""
+        out, todo = [i], [i]
+        while todo:
+            a = self.obstacles[todo.pop()]
+            for j, b in enumerate(self.obstacles):
+                if j in out:
+                    continue
+                d = b.center_at(t) - a.center_at(t)
+                if "cylinder" in (a.shape, b.shape):
+                    d[2] = 0.0
+                if float(np.linalg.norm(d)) < self.radius(a) + self.radius(b):
+                    out.append(j)
+                    todo.append(j)
+        return sorted(out)
+
+    def _tangent(self, t: float, p: Array, o: Obstacle, side: Array) -> Array:
+        """The unit tangent from ``p`` to ``o``'s detour circle on ``side``."""
         d = -o.offset(p, t)  # from the vehicle to the centre
         u = _unit(d)
         if u is None:  # on the centre (axis): straight away from it is as good as any
             u = np.array([1.0, 0.0, 0.0])
-        side = self._side(i, o, u, g - p)
+        s = _unit(side - (side @ u) * u)
+        if s is None:
+            s = _unit(np.cross(np.array([0.0, 0.0, 1.0]), u))
+            s = s if s is not None else np.array([0.0, 1.0, 0.0])
         D, R = float(np.linalg.norm(d)), self.radius(o)
         if D > R:
             a = np.arcsin(R / D)
-            tangent = np.cos(a) * u + np.sin(a) * side
-        else:  # within the detour circle: round it, and out
-            tangent = _unit(side - (R - D) / R * u)
+            return np.cos(a) * u + np.sin(a) * s
+        return _unit(s - (R - D) / R * u)  # within the detour circle: round it, and out
+
+    def _detour(self, t: float, p: Array, g: Array, i: int) -> tuple[Array, list[int]]:
+        """The aim round obstacle ``i`` and those whose detour circles overlap its (its
+        cluster), along the most deflected of their tangents on the encounter's side;
+        and the cluster."""
+        members = self._cluster(t, i)
+        o = self.obstacles[i]
+        u = _unit(-o.offset(p, t))
+        if u is None:
+            u = np.array([1.0, 0.0, 0.0])
+        side = self._side(members[0], o, u, g - p)
+        ahead = _unit(g - p)
+        if ahead is not None and o.shape == "cylinder":
+            ahead = _unit(np.array([ahead[0], ahead[1], 0.0]))
+        lateral = side if ahead is None else _unit(side - (side @ ahead) * ahead)
+        lateral = side if lateral is None else lateral
+        tangents = [self._tangent(t, p, self.obstacles[m], side) for m in members]
+        tangent = max(tangents, key=lambda v: float(v @ lateral))
         out = p + max(float(np.linalg.norm(g - p)), self.min_distance) * tangent
         if o.shape == "cylinder":  # round a vertical pillar: horizontally, at y^d's depth
             out[2] = g[2]
-        return out
+        return out, members
 
     def _side(self, i: int, o: Obstacle, u: Array, e: Array) -> Array:
         """The encounter's passing side (unit, normal to ``u``); chosen at its start."""
