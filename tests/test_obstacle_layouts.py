@@ -179,6 +179,8 @@ def test_validate_warns_of_a_narrow_gap_and_still_exits_0(tmp_path):
     path.write_text(LINE)
     r = invoke("validate", path)
     assert r.exit_code == 0 and "gap" not in r.output
+    # the summary's obstacles row: the shapes and the inflation, 1.4 m + 0.3 m
+    assert "1 cylinder; grown by hull_radius 1.4 m + margin 0.3 m" in " ".join(r.output.split())
 
 
 def _row(stem: str, **metrics) -> RunRow:

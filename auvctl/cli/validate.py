@@ -71,6 +71,21 @@ def _thruster_rows(s: Scenario, vehicle: Vehicle) -> list[tuple[str, str]]:
     return rows
 
 
+def _obstacle_rows(s: Scenario, vehicle: Vehicle) -> list[tuple[str, str]]:
+    """The summary's obstacles row (how many of each shape, how many move, the inflation),
+    for a scenario with obstacles; none without."""
+    if not s.obstacles:
+        return []
+    shapes = [o.shape for o in s.obstacles]
+    kinds = ", ".join(f"{shapes.count(k)} {k}{'s' if shapes.count(k) > 1 else ''}"
+                      for k in ("sphere", "cylinder") if k in shapes)
+    moving = sum(any(v != 0.0 for v in o.velocity) for o in s.obstacles)
+    hull, a = vehicle.spec.hull_radius, s.avoidance
+    return [("obstacles", f"{len(shapes)}: {kinds}" + (f" ({moving} moving)" if moving else "")
+             + f"; grown by hull_radius {hull:g} m + margin {a.margin:g} m; rows for the "
+             f"nearest {a.max_in_reach} in reach")]
+
+
 def warn_gaps(loaded: Any) -> None:
     """A warning for each gap between obstacles (or an obstacle and the workspace box)
     narrower than the vehicle on the reference path (`auvctl.obstacles.gap_warnings`),
@@ -122,6 +137,7 @@ def validate(
                           if substeps != sim.substeps else "") + f", seed {sim.seed}"),
         *_controller_rows(s),
         *_thruster_rows(s, vehicle),
+        *_obstacle_rows(s, vehicle),
         ("workspace", ws or "none"),
         ("disturbance", f"current {'on' if dist.current.enabled else 'off'}, "
                         f"waves {'on' if dist.waves.enabled else 'off'}"),
