@@ -58,8 +58,10 @@ def weights(s: Scenario, vehicle: Vehicle | None = None) -> MPCWeights:
                       weight_matrix(c.R, 6 if t is None else t.n), weight_matrix(c.P))
 
 
-def build_controller(s: Scenario, vehicle: Vehicle, reference: Reference) -> Controller:
-    """The controller a scenario asks for (``controller.type``).
+def build_controller(s: Scenario, vehicle: Vehicle, reference: Reference, *,
+                     take_obstacles: bool = False) -> Controller:
+    """The controller a scenario asks for (``controller.type``); ``take_obstacles``: with
+    the obstacles' rows even when the scenario has none (`obstacle_rows`).
 
     The solver settings are not probed here: `auvctl.controller.factory.check_solver` does
     that (`auvctl.run.build_run` calls it).
@@ -100,15 +102,17 @@ def build_controller(s: Scenario, vehicle: Vehicle, reference: Reference) -> Con
         hold_model=None if c.hold_mass.is_model else c.hold_mass.build_vehicle(vehicle),
         allocation_weight=(DEFAULT_ALLOCATION_WEIGHT if c.allocation_weight is None
                            else c.allocation_weight),
-        obstacles=obstacle_rows(s, vehicle),
+        obstacles=obstacle_rows(s, vehicle, always=take_obstacles),
     )
     return VelocityFormMPC(vehicle, reference, s.simulation.Ts, c.N, c.Nu,
                            weights(s, vehicle), constraint_set(s, vehicle), solve, options)
 
 
-def obstacle_rows(s: Scenario, vehicle: Vehicle) -> ObstacleRows | None:
-    """The QPs' obstacle rows of a scenario's ``[[obstacles]]`` (None: none)."""
-    if not s.obstacles:
+def obstacle_rows(s: Scenario, vehicle: Vehicle, always: bool = False) -> ObstacleRows | None:
+    """The QPs' obstacle rows of a scenario's ``[[obstacles]]`` (None: none); ``always``:
+    the rows even without any, for obstacles given later (a ROS node's,
+    `ObstacleRows.set_obstacles`)."""
+    if not s.obstacles and not always:
         return None
     from auvctl.controller.obstacle_rows import ObstacleRows
     from auvctl.obstacles import obstacles_from

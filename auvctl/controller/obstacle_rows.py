@@ -69,6 +69,17 @@ class ObstacleRows:
         #: the obstacle (index) of each slot of the last geometry, -1: unused
         self.slots = np.full(self.K, -1)
 
+    def set_obstacles(self, obstacles: Sequence[Obstacle]) -> None:
+        """Replace the obstacles (a ROS node's new set, say) between steps.
+
+        The list is replaced in place, so whoever holds `obstacles` sees the new set; the
+        block keeps its ``K`` slots, so no QP changes shape and nothing is recompiled. The
+        next `geometry` is computed afresh; `slots` index the new list.
+        """
+        self.obstacles[:] = list(obstacles)
+        self._cached = None
+        self.slots[:] = -1
+
     def begin_step(self, t: float, previous_plan: Array | None) -> None:
         """A new step at time ``t`` (s); ``previous_plan``: the last step's ``Delta U``
         (Nu, m) in the input's units, None when it made none."""

@@ -14,7 +14,8 @@ from auvctl.errors import AuvctlError
 INSTALL_HINT = (
     "the ROS 2 commands need rclpy and the standard messages: pip install 'auvctl[ros]' "
     "(PyPI wheels ros-rclpy[fastrtps], ros-nav-msgs, ros-geometry-msgs, ros-rosgraph-msgs, "
-    "ros-diagnostic-msgs), or source a ROS 2 installation (its rclpy) before running auvctl"
+    "ros-diagnostic-msgs, ros-visualization-msgs), or source a ROS 2 installation (its "
+    "rclpy) before running auvctl"
 )
 
 
@@ -30,5 +31,6 @@ def require_rclpy() -> None:
         import nav_msgs.msg  # noqa: F401
         import rclpy  # noqa: F401
         import rosgraph_msgs.msg  # noqa: F401
+        import visualization_msgs.msg  # noqa: F401
     except ImportError as exc:
         raise RosUnavailable(f"{INSTALL_HINT} ({exc})") from None

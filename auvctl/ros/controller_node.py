@@ -49,27 +49,74 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped, WrenchStamped
 from nav_msgs.msg import Odometry, Path
 from rclpy.node import Node
-from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray, Header
+from visualization_msgs.msg import Marker, MarkerArray
 
 from auvctl.controller.base import ControlStep
+from auvctl.controller.factory import build_controller, check_solver
 from auvctl.controller.lpv import lpv_model, predicted_outputs
 from auvctl.faults import KnownFaults
-from auvctl.reference import Docking, redirect
-from auvctl.ros import wire
-from auvctl.run import build_run
-from auvctl.scenario import LoadedScenario
+from auvctl.obstacles import obstacles_from
+from auvctl.reference import Docking, Waypoints, redirect
+from auvctl.ros import frames as fr
+from auvctl.ros import markers, wire
+from auvctl.run import Run, build_reference, build_run
+from auvctl.scenario import LoadedScenario, Scenario
+from auvctl.vehicle import load_vehicle
 
 NODE_NAME = "auvctl_controller"
 STEP_STATUS = wire.DIAG_PREFIX + "step"
 INPUT_STATUS = wire.DIAG_PREFIX + "input"
 WATCHDOG_STATUS = wire.DIAG_PREFIX + "watchdog"
 GOAL_STATUS = wire.DIAG_PREFIX + "goal"
+OBSTACLE_STATUS = wire.DIAG_PREFIX + "obstacles"
 
 
 def qos(depth: int = 10) -> QoSProfile:
     """Reliable, keep-last QoS: a lost wrench would be a timed-out step in lock-step."""
     return QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
+
+
+def latched() -> QoSProfile:
+    """Reliable and transient-local, depth 1: a late subscriber gets the last message."""
+    return QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def check_takes_obstacles(s: Scenario) -> None:
+    """What the obstacles' rows need of the scenario (as ``[[obstacles]]`` do).
+
+    Raises
+    ------
+    ValueError
+        The controller is not the proposed one, its QPs are not the condensed ones, or the
+        vehicle file gives no ``hull_radius``.
+    """
+    if s.controller.type != "velocity":
+        why = ('the obstacles are avoided by the proposed controller only '
+               '(controller.type = "velocity")')
+    elif s.solver.formulation != "condensed":
+        why = ('the obstacles are carried by the condensed QPs only (--set '
+               'solver.preset=fast, or solver.formulation = "condensed")')
+    elif load_vehicle(s.vehicle).spec.hull_radius is None:
+        why = (f"the vehicle file {s.vehicle!r} gives no hull_radius (m), the size kept "
+               "clear of obstacles")
+    else:
+        return
+    raise ValueError(f"ROS parameter take_obstacles: {why}")
+
+
+def build_node_run(loaded: LoadedScenario, take_obstacles: bool) -> Run:
+    """`build_run`, with the obstacles' rows in the controller when the node takes
+    obstacles though the scenario has none (empty until a marker comes)."""
+    s = loaded.scenario
+    if not take_obstacles or s.obstacles:
+        return build_run(loaded)
+    check_solver(s, loaded.origin)  # build_run checks it only for its own controller
+    controller = build_controller(s, load_vehicle(s.vehicle), build_reference(s),
+                                  take_obstacles=True)
+    return build_run(loaded, controller)
 
 
 class ControllerNode(Node):
@@ -79,13 +126,18 @@ class ControllerNode(Node):
     (`auvctl.ros.wire`), ``Ts`` (read before the scenario is built: `wire.startup_Ts`),
     ``watchdog_timeout`` (s, default 5 Ts), ``safe_wrench`` (6 floats, N and N m, FRD),
     ``grid_tolerance`` (fraction of Ts, default 0.25), ``goal_speed`` (m/s, default the
-    scenario's docking speed).
+    scenario's docking speed), ``take_obstacles`` (bool, default whether the scenario has
+    ``[[obstacles]]``: see `on_obstacles`).
     """
 
     def __init__(self, loaded: LoadedScenario):
         super().__init__(NODE_NAME)
         self.w = wire.declare_wire(self)
-        run = build_run(loaded)
+        self.take_obstacles = bool(wire.declare_fixed(self, "take_obstacles",
+                                                      bool(loaded.scenario.obstacles)))
+        if self.take_obstacles:
+            check_takes_obstacles(loaded.scenario)
+        run = build_node_run(loaded, self.take_obstacles)
         s = run.scenario
         self.run, self.controller, self.vehicle = run, run.controller, run.vehicle
         self.Ts = s.simulation.Ts
@@ -124,6 +176,7 @@ class ControllerNode(Node):
                            self.create_publisher(Float64MultiArray, t["thrust"], qos()))
         self.create_subscription(Odometry, t["odometry"], self.on_odometry, qos())
         self.create_subscription(PoseStamped, t["goal"], self.on_goal, qos())
+        self._init_obstacles(s, t)
         self.create_timer(self.Ts, self.on_watchdog)
         # loop state
         self.t0_ns: int | None = None
@@ -167,6 +220,8 @@ class ControllerNode(Node):
         k, x_prev, notes = placed
         if self.pending_goal is not None:
             self._apply_goal(x, k)
+        if self.obstacles_pending:
+            self._install_obstacles()
         self.known.tell(self.controller, k)
         try:
             out = self.controller.step(k, k * self.Ts, x, x_prev, self.u_prev)
@@ -330,6 +385,14 @@ class ControllerNode(Node):
                         f"goal rejected: position {pose[:3].tolist()} m (NED) is outside "
                         f"the workspace box {self.box_lo.tolist()} .. {self.box_hi.tolist()}")
             return
+        held = None if self.rows is None else self._obstacle_holding(pose[:3])
+        if held is not None:
+            self.counts["goals_rejected"] += 1
+            self._error(m.header, GOAL_STATUS,
+                        f"goal rejected: position {pose[:3].tolist()} m (NED) lies inside "
+                        f"the obstacle {held[0]!r}/{held[1]} grown by hull_radius + margin "
+                        f"= {self.rows.grow:g} m")
+            return
         self.pending_goal = pose
 
     def _apply_goal(self, x: np.ndarray, k: int) -> None:
@@ -340,6 +403,142 @@ class ControllerNode(Node):
                                              self.Ts)
         self.counts["goals"] += 1
         self.get_logger().info(f"goal {goal.round(3).tolist()} (NED): docking from step {k}")
+
+    # -- obstacles ------------------------------------------------------------------------
+    def _init_obstacles(self, s: Scenario, t: dict[str, str]) -> None:
+        """The book of obstacles (from the scenario's ``[[obstacles]]``), the subscription
+        to ``obstacles`` and, when the controller has the rows, the latched inflated ones."""
+        self.rows = getattr(getattr(self.controller, "options", None), "obstacles", None)
+        self.book = markers.ObstacleBook(
+            obstacles_from(s.obstacles) if self.rows is not None else None)
+        self.obstacles_pending = False  # a new set for the controller at the next step
+        self.obstacle_counts = {"taken": 0, "deleted": 0, "rejected": 0}
+        self.create_subscription(MarkerArray, t["obstacles"], self.on_obstacles, qos())
+        self.pub_inflated = None
+        if self.rows is not None:
+            self.pub_inflated = self.create_publisher(MarkerArray, t["inflated_obstacles"],
+                                                      latched())
+            self._publish_inflated()
+
+    def on_obstacles(self, m: MarkerArray) -> None:
+        """Take a MarkerArray's obstacles (`auvctl.ros.markers`), each marker on its own:
+        ADD/MODIFY puts the obstacle ``(ns, id)``, DELETE removes it, DELETEALL clears
+        (the namespace's, or all with an empty ``ns``); a marker rejected (ERROR, with the
+        reason) changes nothing. A changed set goes to the controller at the next step,
+        and out on ``obstacles/inflated``."""
+        statuses, changed = [], False
+        for marker in m.markers:
+            try:
+                changed = self._take_marker(marker) or changed
+            except ValueError as exc:
+                self.obstacle_counts["rejected"] += 1
+                text = f"obstacle {marker.ns!r}/{marker.id} rejected: {exc}"
+                self.get_logger().error(text)
+                statuses.append(wire.status(OBSTACLE_STATUS, wire.ERROR, text,
+                                            ns=marker.ns, id=marker.id))
+        if changed:
+            self.obstacles_pending = True
+            self._publish_inflated()
+            velocities = {f"velocity {k[0]}/{k[1]}": wire.floats_text(
+                fr.position_to_wire(e.obstacle.velocity, self.w.frames))  # a world vector
+                for k, e in self.book.entries.items()}
+            statuses.append(wire.status(
+                OBSTACLE_STATUS, wire.OK, f"{len(self.book.entries)} obstacle(s) in use",
+                obstacles=len(self.book.entries), **self.obstacle_counts, **velocities))
+        if statuses:
+            now = self.get_clock().now().to_msg()
+            self._diag(Header(stamp=now, frame_id=self.w.world_frame), statuses)
+
+    def _take_marker(self, marker: Marker) -> bool:
+        """Apply one marker to the book; True when the set changed.
+
+        Raises
+        ------
+        ValueError
+            The node takes no obstacles, another action, a marker that is no obstacle
+            (`markers.sighting_of_marker`), a stamp not after the last sighting's, or an
+            obstacle holding the vehicle or the goal (`_check_clear`).
+        """
+        if not self.take_obstacles:
+            raise ValueError("this node takes no obstacles: start it with the ROS parameter "
+                             "take_obstacles:=true")
+        key = (marker.ns, int(marker.id))
+        if marker.action == Marker.DELETEALL:
+            gone = self.book.delete_all(marker.ns)
+        elif marker.action == Marker.DELETE:
+            gone = int(self.book.delete(key))
+        elif marker.action != Marker.ADD:
+            raise ValueError(f"action {marker.action}: ADD/MODIFY ({Marker.ADD}), DELETE "
+                             f"({Marker.DELETE}) or DELETEALL ({Marker.DELETEALL})")
+        else:
+            sighting = markers.sighting_of_marker(marker, self.w.frames, self.w.world_frame,
+                                                  wire.ns_of_stamp(marker.header.stamp))
+            entry = self.book.proposed(key, sighting)
+            if entry is None:
+                return False  # the last sighting again
+            self._check_clear(entry)
+            self.book.put(key, entry)
+            self.obstacle_counts["taken"] += 1
+            return True
+        self.obstacle_counts["deleted"] += gone
+        return gone > 0
+
+    def _since(self, ref_ns: int | None) -> float:
+        """Seconds from an obstacle's ``t = 0`` (the stamp ``ref_ns``; None: the
+        scenario's) to the last step (0 before the first)."""
+        if self.k_last is None:
+            return 0.0
+        t_step = self.k_last * self.Ts
+        return t_step if ref_ns is None else (self.t0_ns - ref_ns) * 1e-9 + t_step
+
+    def _goal_position(self) -> np.ndarray | None:
+        """Where the vehicle comes to rest (m, NED): the goal (taken or pending), the
+        docking pose, a waypoint reference's held last point; None for a spiral."""
+        if self.pending_goal is not None:
+            return self.pending_goal[:3].copy()
+        ref = self.controller.reference
+        if ref.docking is not None:
+            return np.asarray(ref.docking.pose[:3], dtype=float)
+        if isinstance(ref.trajectory, Waypoints):
+            return np.asarray(ref.p_t[:3], dtype=float)
+        return None
+
+    def _check_clear(self, entry: markers.Entry) -> None:
+        """Raise ValueError when the obstacle grown by ``hull_radius + margin`` holds the
+        vehicle's position (the last step's) or the goal, at the last step's time."""
+        o, grow, since = entry.obstacle, self.rows.grow, self._since(entry.ref_ns)
+        for what, p in (("the vehicle's position", None if self.x_prev is None
+                         else self.x_prev[:3]), ("the goal", self._goal_position())):
+            if p is not None and float(o.distance(p, since)) < grow:
+                raise ValueError(f"{what} {np.round(p, 3).tolist()} m (NED) lies inside "
+                                 f"the obstacle grown by hull_radius + margin = {grow:g} m")
+
+    def _obstacle_holding(self, p: np.ndarray) -> markers.Key | None:
+        """The first obstacle whose inflated solid holds ``p`` (m, NED) now, or None."""
+        for key, e in self.book.entries.items():
+            if float(e.obstacle.distance(p, self._since(e.ref_ns))) < self.rows.grow:
+                return key
+        return None
+
+    def _install_obstacles(self) -> None:
+        """Give the controller the book's obstacles (the first odometry has set the
+        scenario's clock): the same row block, nothing recompiled."""
+        self.rows.set_obstacles(self.book.obstacles(self.t0_ns))
+        self.obstacles_pending = False
+
+    def _publish_inflated(self) -> None:
+        """The obstacles grown by ``hull_radius + margin`` (ns ``inflated/<ns>``), each at
+        its last sighting (a scenario's at its ``t = 0``), after a DELETEALL: the array is
+        the whole set."""
+        world = self.w.world_frame
+        out = [Marker(header=Header(frame_id=world), action=Marker.DELETEALL)]
+        for key, e in self.book.entries.items():
+            ns = e.ref_ns if e.ref_ns is not None else (self.t0_ns or 0)
+            out.append(markers.marker_of_obstacle(
+                e.obstacle, 0.0, self.w.frames, Header(stamp=wire.stamp(ns), frame_id=world),
+                (markers.INFLATED_NS + key[0], key[1]), grow=self.rows.grow,
+                unbounded_height=markers.UNBOUNDED_HEIGHT, color=markers.INFLATED_COLOR))
+        self.pub_inflated.publish(MarkerArray(markers=out))
 
     # -- watchdog -------------------------------------------------------------------------
     def on_watchdog(self) -> None:

@@ -98,6 +98,14 @@ def is_unit(q: Array, tol: float = UNIT_TOLERANCE) -> bool:
     return bool(np.all(np.isfinite(q)) and abs(float(np.linalg.norm(q)) - 1.0) <= tol)
 
 
+def z_axis_of_quat(q: Array) -> Array:
+    """The third column of the rotation of a unit quaternion ``(x, y, z, w)``: where the
+    rotated frame's z axis points in the frame it is given in (both world frames have a
+    vertical z, so a marker's axis is vertical when this is ``(0, 0, +-1)``)."""
+    x, y, z, w = np.asarray(q, dtype=float)
+    return np.array([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])
+
+
 def _check(frames: str) -> None:
     if frames not in FRAMES:
         raise ValueError(f"frames must be one of {FRAMES}, not {frames!r}")

@@ -36,6 +36,8 @@ TOPICS = {
     "diagnostics": "diagnostics",
     "goal": "goal",
     "thrust": "thrust",
+    "obstacles": "obstacles",
+    "inflated_obstacles": "obstacles/inflated",
 }
 #: frame ids of the two conventions (REP-105 names; the "_ned"/"_frd" suffixes of REP-103)
 FRAME_IDS = {"enu": ("map", "base_link"), "ned": ("map_ned", "base_link_frd")}
