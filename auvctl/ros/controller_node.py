@@ -35,6 +35,13 @@ lock-step plant drives its thrusters with). The safe command is the forces
 and the wrench published then is ``T`` times them; after it the next step resumes from
 those forces. The scenario's known faults (``[[faults]]`` with ``known = true``) are told
 to the controller at their steps, as ``simulate`` does (`auvctl.faults.KnownFaults`).
+
+Obstacles (docs/ros.md#obstacles). With ``take_obstacles`` (default: whether the scenario
+has ``[[obstacles]]``) the controller is built with the obstacles' rows, empty until
+markers come on ``obstacles`` (`on_obstacles`, `auvctl.ros.markers`); each changed set
+replaces the rows' list before the next step (`ObstacleRows.set_obstacles`: nothing is
+recompiled) and is published grown by ``hull_radius + margin`` on ``obstacles/inflated``
+(latched). Without it the controller is the one ``simulate`` builds, as before.
 """
 
 from __future__ import annotations
@@ -76,6 +83,11 @@ OBSTACLE_STATUS = wire.DIAG_PREFIX + "obstacles"
 def qos(depth: int = 10) -> QoSProfile:
     """Reliable, keep-last QoS: a lost wrench would be a timed-out step in lock-step."""
     return QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
+
+
+def _xyz(p: np.ndarray) -> list[float]:
+    """A position for a message: mm, and no negative zero (an ENU conversion's)."""
+    return (np.round(np.asarray(p, dtype=float), 3) + 0.0).tolist()
 
 
 def latched() -> QoSProfile:
@@ -176,7 +188,6 @@ class ControllerNode(Node):
                            self.create_publisher(Float64MultiArray, t["thrust"], qos()))
         self.create_subscription(Odometry, t["odometry"], self.on_odometry, qos())
         self.create_subscription(PoseStamped, t["goal"], self.on_goal, qos())
-        self._init_obstacles(s, t)
         self.create_timer(self.Ts, self.on_watchdog)
         # loop state
         self.t0_ns: int | None = None
@@ -193,6 +204,7 @@ class ControllerNode(Node):
         self.answer: tuple[int, np.ndarray, list[tuple[object, object]]] | None = None
         self.counts = {"steps": 0, "rejected": 0, "skipped": 0, "off_grid": 0, "late": 0,
                        "watchdog": 0, "goals": 0, "goals_rejected": 0, "repeated": 0}
+        self._init_obstacles(s, t)
 
     # -- publishing ---------------------------------------------------------------------
     def _diag(self, header: Header, statuses: list) -> DiagnosticArray:
@@ -389,7 +401,7 @@ class ControllerNode(Node):
         if held is not None:
             self.counts["goals_rejected"] += 1
             self._error(m.header, GOAL_STATUS,
-                        f"goal rejected: position {pose[:3].tolist()} m (NED) lies inside "
+                        f"goal rejected: position {_xyz(pose[:3])} m (NED) lies inside "
                         f"the obstacle {held[0]!r}/{held[1]} grown by hull_radius + margin "
                         f"= {self.rows.grow:g} m")
             return
@@ -510,7 +522,7 @@ class ControllerNode(Node):
         for what, p in (("the vehicle's position", None if self.x_prev is None
                          else self.x_prev[:3]), ("the goal", self._goal_position())):
             if p is not None and float(o.distance(p, since)) < grow:
-                raise ValueError(f"{what} {np.round(p, 3).tolist()} m (NED) lies inside "
+                raise ValueError(f"{what} {_xyz(p)} m (NED) lies inside "
                                  f"the obstacle grown by hull_radius + margin = {grow:g} m")
 
     def _obstacle_holding(self, p: np.ndarray) -> markers.Key | None:
