@@ -417,3 +417,29 @@ def test_taking_obstacles_needs_the_condensed_qps(tmp_path):
                        env=dict(os.environ), timeout=120)
     assert r.returncode == 2 and "take_obstacles" in r.stderr and "condensed" in r.stderr
     assert "Traceback" not in r.stderr
+
+
+@pytest.mark.closed_loop
+def test_lock_step_among_a_scenarios_moving_obstacle_equals_simulate(ros, tmp_path):
+    """``case2_moving`` (a sphere crossing the first line) for its first 60 s, the
+    encounter at 50 s: ``ros sim`` against ``ros control`` (which starts with the
+    scenario's obstacle) gives ``simulate``'s positions to 1e-6 m, the margin kept."""
+    from auvctl.log import read_log
+    from auvctl.obstacles import clearance, obstacles_from
+    from auvctl.run import run_scenario
+    from auvctl.scenario import load_scenario
+
+    sets = ["simulation.duration=60", 'solver.preset="fast"']
+    log = tmp_path / "moving.h5"
+    lock_step.lock_step(tmp_path, "case2_moving",
+                        [a for s in sets for a in ("--set", s)], log)
+    ros_res = read_log(log)
+    loaded = load_scenario("case2_moving", sets)
+    ref = run_scenario(loaded)
+    assert ros_res.n == ref.n == 601
+    assert np.abs(ros_res.eta[:, :3] - ref.eta[:, :3]).max() < 1e-6
+    s = loaded.scenario
+    c = clearance(obstacles_from(s.obstacles), ros_res.eta[:, :3], ros_res.time,
+                  load_vehicle(s.vehicle).spec.hull_radius)
+    print(f"least clearance {c.min():.4f} m")
+    assert c.min() > s.avoidance.margin - 0.01
