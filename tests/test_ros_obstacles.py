@@ -42,7 +42,7 @@ AUVCTL, spin_until, start, stop = (lock_step.AUVCTL, lock_step.spin_until, lock_
 
 EVERY_DEPTH = np.array([-np.inf, np.inf])
 
-#: a 20 m line along north at 0.25 m/s (the Naminow-D, the fast preset: condensed QPs)
+#: a 20 m line along north at 0.25 m/s (the Naminow-D, the fast preset)
 LINE = """
 name = "line"
 [simulation]
@@ -411,11 +411,12 @@ def test_a_scenarios_obstacles_are_the_nodes_from_the_start(ros, tmp_path):
         node.destroy_node()
 
 
-def test_taking_obstacles_needs_the_condensed_qps(tmp_path):
-    r = subprocess.run([*AUVCTL, "ros", "control", "case2_test1", "--ros-args", "-p",
-                        "take_obstacles:=true"], capture_output=True, text=True,
-                       env=dict(os.environ), timeout=120)
-    assert r.returncode == 2 and "take_obstacles" in r.stderr and "condensed" in r.stderr
+def test_taking_obstacles_needs_the_proposed_controller(tmp_path):
+    r = subprocess.run([*AUVCTL, "ros", "control", "case2_test1", "--set",
+                        'controller.type="pid"', "--ros-args", "-p", "take_obstacles:=true"],
+                       capture_output=True, text=True, env=dict(os.environ), timeout=120)
+    assert r.returncode == 2 and "take_obstacles" in r.stderr, r.stderr
+    assert "proposed controller only" in r.stderr
     assert "Traceback" not in r.stderr
 
 

@@ -102,15 +102,12 @@ def check_takes_obstacles(s: Scenario) -> None:
     Raises
     ------
     ValueError
-        The controller is not the proposed one, its QPs are not the condensed ones, or the
-        vehicle file gives no ``hull_radius``.
+        The controller is not the proposed one, or the vehicle file gives no
+        ``hull_radius``.
     """
     if s.controller.type != "velocity":
         why = ('the obstacles are avoided by the proposed controller only '
                '(controller.type = "velocity")')
-    elif s.solver.formulation != "condensed":
-        why = ('the obstacles are carried by the condensed QPs only (--set '
-               'solver.preset=fast, or solver.formulation = "condensed")')
     elif load_vehicle(s.vehicle).spec.hull_radius is None:
         why = (f"the vehicle file {s.vehicle!r} gives no hull_radius (m), the size kept "
                "clear of obstacles")
