@@ -81,8 +81,9 @@ class LookAhead:
         self.grow, self.clearance, self.min_distance = float(grow), float(clearance), \
             float(min_distance)
         self.horizon_steps = int(horizon_steps)
-        #: the passing side per obstacle (its index) of the encounter under way: a unit
-        #: vector normal to the line of sight to the obstacle, kept until it is left
+        #: the passing side per obstacle (its ``id``: the set may change under a ROS node,
+        #: and indices with it; a cluster's by its first member's) of the encounter under
+        #: way: a unit vector normal to the line of sight, kept until it is left
         self.sides: dict[int, Array] = {}
         #: the clear goal while y^d crosses an obstacle: (its time, its position, the
         #: time y^d gets clear), kept while it stays clear
@@ -234,7 +235,7 @@ class LookAhead:
         u = _unit(-o.offset(p, t))
         if u is None:
             u = np.array([1.0, 0.0, 0.0])
-        side = self._side(members[0], o, u, g - p)
+        side = self._side(id(self.obstacles[members[0]]), o, u, g - p)
         ahead = _unit(g - p)
         if ahead is not None and o.shape == "cylinder":
             ahead = _unit(np.array([ahead[0], ahead[1], 0.0]))
@@ -285,12 +286,14 @@ class LookAhead:
     def _end_encounters(self, t: float, p: Array, blocking: set[int]) -> None:
         """Forget the side of an obstacle no longer in the way once the vehicle is clear
         of its detour circle by a circle's radius (the encounter is over)."""
-        for i in list(self.sides):
-            if i >= len(self.obstacles):  # the set was replaced
-                del self.sides[i]
-            elif i not in blocking and float(np.linalg.norm(
-                    self.obstacles[i].offset(p, t))) > 2.0 * self.radius(self.obstacles[i]):
-                del self.sides[i]
+        here = {id(o): o for o in self.obstacles}
+        near = {id(self.obstacles[i]) for i in blocking}
+        for key in list(self.sides):
+            o = here.get(key)
+            if o is None:  # no longer in the set (a ROS node deleted it)
+                del self.sides[key]
+            elif key not in near and float(np.linalg.norm(o.offset(p, t))) > 2.0 * self.radius(o):
+                del self.sides[key]
 
 
 class StuckMonitor:
