@@ -72,15 +72,20 @@ class LookAhead:
     horizon_steps : int
         The prediction horizon ``N``: the aim leads the vehicle by at most
         ``min_distance`` plus what the reference covers in ``N`` steps.
+    reach : float
+        m, how far the vehicle can get in a horizon: within it of an inflated obstacle
+        the aim keeps the reference's pace even with nothing in the way.
     """
 
     def __init__(self, obstacles: Sequence[Obstacle], grow: float,
                  clearance: float = DETOUR_CLEARANCE,
-                 min_distance: float = MIN_AIM_DISTANCE, horizon_steps: int = 20):
+                 min_distance: float = MIN_AIM_DISTANCE, horizon_steps: int = 20,
+                 reach: float = 0.0):
         self.obstacles = obstacles
         self.grow, self.clearance, self.min_distance = float(grow), float(clearance), \
             float(min_distance)
         self.horizon_steps = int(horizon_steps)
+        self.reach = float(reach)
         #: the passing side per obstacle (its ``id``: the set may change under a ROS node,
         #: and indices with it; a cluster's by its first member's) of the encounter under
         #: way: a unit vector normal to the line of sight, kept until it is left
@@ -125,7 +130,7 @@ class LookAhead:
             target, members = self._detour(t, p, target, hit)
             blocking.update(members)
         self._end_encounters(t, p, blocking)
-        if not blocking and target is goal:
+        if not blocking and target is goal and not self._near(t, p):
             return goal.copy()
         # the reference's pace: a little more than y^d covers in a horizon (at least
         # min_distance), so that the detour's longer way keeps up without running ahead
@@ -137,6 +142,15 @@ class LookAhead:
         d = target - p
         n = float(np.linalg.norm(d))
         return target if n <= pace else p + d * (pace / n)
+
+    def _near(self, t: float, p: Array) -> bool:
+        """Whether an inflated obstacle lies within ``reach`` of ``p`` (m) at ``t`` (s):
+        then a vehicle far behind ``y^d`` catches up at the reference's pace, not at full
+        speed (with the paper's constant-velocity terminal condition, the momentum of a
+        catch-up can carry it past the rows)."""
+        return any(o.in_depth(p[2], t, self.grow + self.reach)
+                   and float(np.linalg.norm(o.offset(p, t))) < o.radius + self.grow + self.reach
+                   for o in self.obstacles)
 
     def _inside(self, t: float, q: Array) -> bool:
         """Whether ``q`` (m) lies inside a detour circle at time ``t`` (s)."""
@@ -241,8 +255,15 @@ class LookAhead:
             ahead = _unit(np.array([ahead[0], ahead[1], 0.0]))
         lateral = side if ahead is None else _unit(side - (side @ ahead) * ahead)
         lateral = side if lateral is None else lateral
-        tangents = [self._tangent(t, p, self.obstacles[m], side) for m in members]
-        tangent = max(tangents, key=lambda v: float(v @ lateral))
+        obs = [self.obstacles[m] for m in members]
+        if any(float(np.linalg.norm(b.offset(p, t))) < self.radius(b) for b in obs):
+            # within the cluster's circles (between two of them, say): round the member that
+            # reaches farthest toward the passing side; another's tangent may lead into it
+            lead = max(obs, key=lambda b: float(b.center_at(t) @ lateral) + self.radius(b))
+            tangent = self._tangent(t, p, lead, side)
+        else:  # outside them all: the most deflected tangent is the cluster's hull's
+            tangents = [self._tangent(t, p, b, side) for b in obs]
+            tangent = max(tangents, key=lambda v: float(v @ lateral))
         out = p + max(float(np.linalg.norm(g - p)), self.min_distance) * tangent
         if o.shape == "cylinder":  # round a vertical pillar: horizontally, at y^d's depth
             out[2] = g[2]
