@@ -18,11 +18,13 @@ Pure numpy: the controller's core without the solver stack.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from auvctl.controller.obstacle_kernel import ArraysOf, ObstacleArrays
 from auvctl.kinematics import Array
 from auvctl.obstacles import Obstacle
 
@@ -54,6 +56,12 @@ MAX_DETOURS = 3
 def _unit(v: Array) -> Array | None:
     n = float(np.linalg.norm(v))
     return None if n < 1e-9 else v / n
+
+
+def _row_dots(a: Array, b: Array) -> Array:
+    """The dot products of the rows of ``a`` and ``b`` (M, 3), each as ``a[i] @ b[i]``
+    (a stacked matrix product: the numbers of the one-obstacle products)."""
+    return np.matmul(a[:, None, :], b[:, :, None])[:, 0, 0]
 
 
 class LookAhead:
@@ -88,6 +96,8 @@ class LookAhead:
         #: the clear goal while y^d crosses an obstacle: (its time, its position, the
         #: time y^d gets clear), kept while it stays clear
         self._exit: tuple[float, Array, float] | None = None
+        self._arrays_of = ArraysOf()  # the obstacles as arrays, rebuilt when they change
+        self._lists: tuple | None = None
 
     def radius(self, o: Obstacle) -> float:
         """The detour circle's radius for ``o``, m."""
@@ -140,9 +150,43 @@ class LookAhead:
 
     def _inside(self, t: float, q: Array) -> bool:
         """Whether ``q`` (m) lies inside a detour circle at time ``t`` (s)."""
-        return any(o.in_depth(q[2], t, self.grow)
-                   and float(np.linalg.norm(o.offset(q, t))) < self.radius(o)
-                   for o in self.obstacles)
+        arr, (cyl, zlo, zhi, vz) = self._prepared()
+        if not cyl:
+            return False
+        d = self._offsets(arr, t, np.asarray(q, dtype=float)[None])[0]
+        dist = np.sqrt(_row_dots(d, d)).tolist()
+        z = float(q[2])
+        return any(self._in_depth(cyl[i], zlo[i], zhi[i], vz[i], z, t)
+                   and dist[i] < self.radius_of(arr, i) for i in range(len(cyl)))
+
+    def _prepared(self) -> tuple[ObstacleArrays, tuple[list, list, list, list]]:
+        """The obstacles as arrays, and their cylinder flags, depth spans and vertical
+        speeds as lists (for the per-obstacle tests in floats); rebuilt when they change."""
+        arr = self._arrays_of(self.obstacles)
+        if self._lists is None or self._lists[0] is not arr:
+            self._lists = (arr, (arr.cylinder.tolist(), arr.z_range[:, 0].tolist(),
+                                 arr.z_range[:, 1].tolist(), arr.velocity[:, 2].tolist()))
+        return self._lists
+
+    @staticmethod
+    def _offsets(arr: ObstacleArrays, t: float, points: Array) -> Array:
+        """`Obstacle.offset` of each of ``points`` (P, 3), m, at time ``t`` (s) from every
+        obstacle, (P, M, 3)."""
+        d = points[:, None, :] - (arr.center + t * arr.velocity)
+        d[:, arr.cylinder, 2] = 0.0
+        return d
+
+    def _in_depth(self, cyl: bool, zlo: float, zhi: float, vz: float, z: float,
+                  t: float) -> bool:
+        """`Obstacle.in_depth` of depth ``z`` (m) at time ``t`` (s), in floats."""
+        if not cyl:
+            return True
+        dz = t * vz
+        return z >= zlo + dz - self.grow and z <= zhi + dz + self.grow
+
+    def radius_of(self, arr: ObstacleArrays, i: int) -> float:
+        """`radius` of obstacle ``i`` of ``arr``, m."""
+        return float(arr.radius[i]) + self.grow + self.clearance
 
     def _clear_goal(self, t: float, goal: Array,
                     future: Callable[[int], tuple[float, Array]] | None
@@ -169,24 +213,34 @@ class LookAhead:
         return goal, t
 
     def _first_in_the_way(self, t: float, p: Array, g: Array) -> int | None:
-        """The obstacle whose detour circle the segment ``p -> g`` enters first."""
+        """The obstacle whose detour circle the segment ``p -> g`` enters first (the
+        offsets and their products for all obstacles at once)."""
+        arr, (cyl, zlo, zhi, vz) = self._prepared()
+        M = len(cyl)
+        if not M:
+            return None
+        D = self._offsets(arr, t, np.stack((p, g)))  # from the centres
+        d = D[0]
+        e = D[1] - d
+        products = _row_dots(np.concatenate((e, d, d)), np.concatenate((e, e, d))).tolist()
         best, first = None, np.inf
-        for i, o in enumerate(self.obstacles):
-            if not (o.in_depth(p[2], t, self.grow) or o.in_depth(g[2], t, self.grow)):
+        for i in range(M):
+            if not (self._in_depth(cyl[i], zlo[i], zhi[i], vz[i], float(p[2]), t)
+                    or self._in_depth(cyl[i], zlo[i], zhi[i], vz[i], float(g[2]), t)):
                 continue
-            d, e = o.offset(p, t), o.offset(g, t) - o.offset(p, t)  # from the centre
             # |d + lam e| = R: the segment's entry into the circle of the detour's inner
             # half (0: it starts inside and heads no farther out)
-            R, ee, de = self.radius(o) - 0.5 * self.clearance, float(e @ e), float(d @ e)
-            disc = de * de - ee * (float(d @ d) - R * R)
-            if float(d @ d) < R * R:
+            R = self.radius_of(arr, i) - 0.5 * self.clearance
+            ee, de, dd = products[i], products[M + i], products[2 * M + i]
+            disc = de * de - ee * (dd - R * R)
+            if dd < R * R:
                 if de >= 0.0:
                     continue
                 lam = 0.0
             elif ee < 1e-12 or disc <= 0.0:
                 continue
             else:
-                lam = (-de - np.sqrt(disc)) / ee
+                lam = (-de - math.sqrt(disc)) / ee
                 if not 0.0 <= lam <= 1.0:
                     continue
             if lam < first:

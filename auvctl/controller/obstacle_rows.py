@@ -26,12 +26,18 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from auvctl.controller import obstacle_kernel
 from auvctl.controller.condensed import NO_LOWER, DenseQP
+from auvctl.controller.obstacle_kernel import ObstacleArrays
 from auvctl.kinematics import Array
 from auvctl.obstacles import AvoidanceSettings, Obstacle
 
 if TYPE_CHECKING:
     from auvctl.controller.condensed import CondensedPrediction
+    from auvctl.controller.obstacle_kernel import ObstacleKernels
+
+#: `ObstacleRows`' plan when there is none, as the compiled geometry takes it
+_NO_PLAN = np.empty((0, 1))
 
 
 class ObstacleRows:
@@ -67,7 +73,8 @@ class ObstacleRows:
         self._token = 0
         self._cached: tuple | None = None
         #: the obstacle (index) of each slot of the last geometry, -1: unused
-        self.slots = np.full(self.K, -1)
+        self.slots = np.full(self.K, -1, dtype=np.int64)
+        self._arrays_of = obstacle_kernel.ArraysOf()
 
     def set_obstacles(self, obstacles: Sequence[Obstacle]) -> None:
         """Replace the obstacles (a ROS node's new set, say) between steps.
@@ -101,20 +108,19 @@ class ObstacleRows:
         u = (u / pred.tau_scale[None, :]).ravel()
         return (X + (pred.Gx @ u).reshape(self.N, 12))[:, :3]
 
-    def _arrays(self) -> tuple[Array, Array, Array, Array, Array]:
-        """The obstacles as arrays (M = their number): centres at ``t = 0`` and
-        velocities (M, 3), radii (M,), cylinder flags (M,), depth spans (M, 2); rebuilt
-        when the set changes."""
-        key = tuple(map(id, self.obstacles))
-        if key != getattr(self, "_key", None):
-            obs = self.obstacles
-            self._arr = (np.array([o.center for o in obs]).reshape(-1, 3),
-                         np.array([o.velocity for o in obs]).reshape(-1, 3),
-                         np.array([o.radius for o in obs]),
-                         np.array([o.shape == "cylinder" for o in obs], dtype=bool),
-                         np.array([o.z_range for o in obs]).reshape(-1, 2))
-            self._key = key
-        return self._arr
+    def _arrays(self) -> ObstacleArrays:
+        """The obstacles as arrays (`obstacle_arrays`; M = their number): centres at
+        ``t = 0`` and velocities (M, 3), radii (M,), cylinder flags (M,), depth spans
+        (M, 2); rebuilt when the set changes."""
+        return self._arrays_of(self.obstacles)
+
+    @staticmethod
+    def kernels(pred: CondensedPrediction) -> ObstacleKernels | None:
+        """The compiled obstacle kernels when ``pred`` computes with its compiled kernel
+        (the fast path after its switch), else None: numpy."""
+        if getattr(pred, "kernel", None) is None:
+            return None
+        return obstacle_kernel.kernels()
 
     def geometry(self, pred: CondensedPrediction) -> tuple[Array, Array, Array]:
         """The step's normals (K, N, 3), right-hand sides ``n^T c + rho + grow`` (K, N), m,
@@ -130,6 +136,12 @@ class ObstacleRows:
         N, K = self.N, self.K
         normals, rhs = np.zeros((K, N, 3)), np.ones((K, N))
         active = np.zeros((K, N), dtype=bool)
+        ks = self.kernels(pred)
+        if ks is not None:
+            self._compiled_geometry(ks, pred, normals, rhs, active)
+            out = (normals, rhs, active)
+            self._cached = (self._token, out)
+            return out
         self.slots[:] = -1
         c0, vel, radius, cyl, zr = self._arrays()
         if len(radius):
@@ -149,6 +161,17 @@ class ObstacleRows:
         out = (normals, rhs, active)
         self._cached = (self._token, out)
         return out
+
+    def _compiled_geometry(self, ks: ObstacleKernels, pred: CondensedPrediction,
+                           normals: Array, rhs: Array, active: Array) -> None:
+        """`geometry` through the compiled kernel (``ks.geometry``), into its outputs."""
+        arr = self._arrays()
+        plan = self._plan if self._plan is not None else _NO_PLAN
+        ks.geometry(arr.center, arr.velocity, arr.radius, arr.cylinder, arr.z_range,
+                    self.t, self.Ts, self.grow, self.reach,
+                    np.ascontiguousarray(pred.X_free), np.ascontiguousarray(pred.DX_free[0]),
+                    np.ascontiguousarray(pred.Gx), np.ascontiguousarray(plan),
+                    pred.tau_scale, np.empty((self.N, 3)), normals, rhs, active, self.slots)
 
     def _fill(self, chosen: Array, pts: Array, times: Array, centres: Array,
               d_here: Array, radius: Array, cyl: Array, zr: Array, vel: Array,
@@ -191,6 +214,23 @@ class ObstacleRows:
         up[~active] = 1.0
         return A.reshape(self.K * N, -1), up.ravel()
 
+    def rows_into(self, pred: CondensedPrediction, A: Array, up: Array, first: int
+                  ) -> Array | None:
+        """`rows` written into rows ``first..first + K N`` of ``A`` (its first ``m Nu``
+        columns) and ``up``; returns, when computed by the compiled kernel, whether each
+        row has a nonzero coefficient (K N,), else None."""
+        normals, rhs, active = self.geometry(pred)
+        ks = self.kernels(pred)
+        k = first + self.K * self.N
+        if ks is None:
+            A_obs, up_obs = self.rows(pred)
+            A[first:k, :A_obs.shape[1]], up[first:k] = A_obs, up_obs
+            return None
+        used = np.empty(self.K * self.N, dtype=np.bool_)
+        ks.rows(normals, rhs, active, np.ascontiguousarray(pred.Gx),
+                np.ascontiguousarray(pred.X_free), A, up, used, first)
+        return used
+
 
 class ObstacleQP(DenseQP):
     """A `DenseQP` in ``z = [u; s]`` whose two-sided rows are the plain QP's (written by
@@ -218,6 +258,8 @@ class ObstacleQP(DenseQP):
         self._g[n:] = 0.5 * block.weight
         self._m_two = -1  # the plain QP's two-sided rows: known at the first write
         self._E = np.zeros((m_eq, n + K))
+        #: per block row, a nonzero coefficient (from the compiled rows; None: unknown)
+        self._used: Array | None = None
 
     def set_two_sided(self, Hq: Array, g: Array, c: float, A: Array, upper: Array,
                       lower: Array, E: Array | None = None, e: Array | None = None) -> None:
@@ -228,9 +270,7 @@ class ObstacleQP(DenseQP):
         self._H[:n, :n] = Hq
         self._g[:n] = g
         self._A[:m, :n], self._up[:m], self._lo[:m] = A, upper, lower
-        A_obs, up_obs = self.block.rows(self.pred)
-        k = m + len(A_obs)
-        self._A[m:k, :n], self._up[m:k] = A_obs, up_obs
+        self._used = self.block.rows_into(self.pred, self._A, self._up, m)
         if E is not None and len(E):
             self._E[:, :n] = E
         super().set_two_sided(self._H, self._g, c, self._A, self._up, self._lo,
@@ -252,6 +292,12 @@ class ObstacleQP(DenseQP):
         z = np.asarray(self.solution, dtype=float) if m >= 0 else np.zeros(0)
         if z.shape != (n + K,):  # no answer (a failed solve): nothing known
             return np.zeros(K, dtype=np.int64), np.zeros(K)
+        ks = self.block.kernels(self.pred)
+        if ks is not None and self._used is not None:
+            tight, slack = np.empty(K, dtype=np.int64), np.empty(K)
+            ks.block_state(self._A, self._up, self._used, z, m, K, N, n, float(tol),
+                           tight, slack)
+            return tight, slack
         A, up = self._A[m:m + K * N], self._up[m:m + K * N]
         tight = (A @ z >= up - tol) & np.any(A[:, :n] != 0.0, axis=1)
         return tight.reshape(K, N).sum(axis=1), np.maximum(z[n:], 0.0)
