@@ -53,8 +53,14 @@ CROSSING_SPEED = 0.02
 MAX_DETOURS = 3
 
 
+def _norm(v: Array) -> float:
+    """``np.linalg.norm`` of a vector (its very number: the root of ``v @ v``), without
+    its overhead."""
+    return math.sqrt(float(v @ v))
+
+
 def _unit(v: Array) -> Array | None:
-    n = float(np.linalg.norm(v))
+    n = _norm(v)
     return None if n < 1e-9 else v / n
 
 
@@ -139,13 +145,13 @@ class LookAhead:
             return goal.copy()
         # the reference's pace: a little more than y^d covers in a horizon (at least
         # min_distance), so that the detour's longer way keeps up without running ahead
-        step = 0.0 if future is None else float(np.linalg.norm(future(1)[1] - goal))
+        step = 0.0 if future is None else _norm(future(1)[1] - goal)
         pace = max(self.min_distance, PACE * step * self.horizon_steps)
         if t_clear > t:  # y^d is inside an obstacle: reach its exit when y^d does
-            need = DETOUR_FACTOR * float(np.linalg.norm(target - p)) / (t_clear - t)
+            need = DETOUR_FACTOR * _norm(target - p) / (t_clear - t)
             pace = float(np.clip(AIM_LAG * need, MIN_PACE, pace))
         d = target - p
-        n = float(np.linalg.norm(d))
+        n = _norm(d)
         return target if n <= pace else p + d * (pace / n)
 
     def _inside(self, t: float, q: Array) -> bool:
@@ -219,7 +225,7 @@ class LookAhead:
         M = len(cyl)
         if not M:
             return None
-        D = self._offsets(arr, t, np.stack((p, g)))  # from the centres
+        D = self._offsets(arr, t, np.array((p, g), dtype=float))  # from the centres
         d = D[0]
         e = D[1] - d
         products = _row_dots(np.concatenate((e, d, d)), np.concatenate((e, e, d))).tolist()
@@ -259,7 +265,7 @@ class LookAhead:
                 d = b.center_at(t) - a.center_at(t)
                 if "cylinder" in (a.shape, b.shape):
                     d[2] = 0.0
-                if float(np.linalg.norm(d)) < self.radius(a) + self.radius(b):
+                if _norm(d) < self.radius(a) + self.radius(b):
                     out.append(j)
                     todo.append(j)
         return sorted(out)
@@ -274,7 +280,7 @@ class LookAhead:
         if s is None:
             s = _unit(np.cross(np.array([0.0, 0.0, 1.0]), u))
             s = s if s is not None else np.array([0.0, 1.0, 0.0])
-        D, R = float(np.linalg.norm(d)), self.radius(o)
+        D, R = _norm(d), self.radius(o)
         if D > R:
             a = np.arcsin(R / D)
             return np.cos(a) * u + np.sin(a) * s
@@ -297,7 +303,7 @@ class LookAhead:
         lateral = side if lateral is None else lateral
         tangents = [self._tangent(t, p, self.obstacles[m], side) for m in members]
         tangent = max(tangents, key=lambda v: float(v @ lateral))
-        out = p + max(float(np.linalg.norm(g - p)), self.min_distance) * tangent
+        out = p + max(_norm(g - p), self.min_distance) * tangent
         if o.shape == "cylinder":  # round a vertical pillar: horizontally, at y^d's depth
             out[2] = g[2]
         return out, members
@@ -324,14 +330,14 @@ class LookAhead:
         if o.shape == "cylinder":
             v[2] = 0.0
         v_perp = v - (v @ u) * u
-        if np.linalg.norm(v_perp) > CROSSING_SPEED:
-            return -v_perp / np.linalg.norm(v_perp)
+        if _norm(v_perp) > CROSSING_SPEED:
+            return -v_perp / _norm(v_perp)
         eh = _unit(e)
         if eh is not None:
             # the centre's offset from the line p -> goal, as seen from the vehicle
             off = u - (u @ eh) * eh
             s = _unit(-(off - (off @ u) * u))
-            if s is not None and np.linalg.norm(off) > 1e-3:
+            if s is not None and _norm(off) > 1e-3:
                 return s
         # head on: starboard of the line of sight in the horizontal plane (NED: z down)
         s = _unit(np.cross(np.array([0.0, 0.0, 1.0]), u))
@@ -346,7 +352,7 @@ class LookAhead:
             o = here.get(key)
             if o is None:  # no longer in the set (a ROS node deleted it)
                 del self.sides[key]
-            elif key not in near and float(np.linalg.norm(o.offset(p, t))) > 2.0 * self.radius(o):
+            elif key not in near and _norm(o.offset(p, t)) > 2.0 * self.radius(o):
                 del self.sides[key]
 
 

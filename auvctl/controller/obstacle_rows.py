@@ -75,6 +75,7 @@ class ObstacleRows:
         #: the obstacle (index) of each slot of the last geometry, -1: unused
         self.slots = np.full(self.K, -1, dtype=np.int64)
         self._arrays_of = obstacle_kernel.ArraysOf()
+        self._kernels: tuple[ObstacleKernels | None] | None = None  # asked for once
 
     def set_obstacles(self, obstacles: Sequence[Obstacle]) -> None:
         """Replace the obstacles (a ROS node's new set, say) between steps.
@@ -114,13 +115,15 @@ class ObstacleRows:
         (M, 2); rebuilt when the set changes."""
         return self._arrays_of(self.obstacles)
 
-    @staticmethod
-    def kernels(pred: CondensedPrediction) -> ObstacleKernels | None:
+    def kernels(self, pred: CondensedPrediction) -> ObstacleKernels | None:
         """The compiled obstacle kernels when ``pred`` computes with its compiled kernel
-        (the fast path after its switch), else None: numpy."""
+        (the fast path after its switch), else None: numpy. Asked for once, when the
+        prediction first has its kernel."""
         if getattr(pred, "kernel", None) is None:
             return None
-        return obstacle_kernel.kernels()
+        if self._kernels is None:
+            self._kernels = (obstacle_kernel.kernels(),)
+        return self._kernels[0]
 
     def geometry(self, pred: CondensedPrediction) -> tuple[Array, Array, Array]:
         """The step's normals (K, N, 3), right-hand sides ``n^T c + rho + grow`` (K, N), m,
