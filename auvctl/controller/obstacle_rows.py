@@ -146,15 +146,10 @@ class ObstacleRows:
             self._cached = (self._token, out)
             return out
         self.slots[:] = -1
-        c0, vel, radius, cyl, zr = self._arrays()
+        _, vel, radius, cyl, zr = self._arrays()
         if len(radius):
-            times = self.t + self.Ts * np.arange(1, N + 1)
-            centres = c0[:, None, :] + times[None, :, None] * vel[:, None, :]  # (M, N, 3)
-            horizontal = np.where(cyl, 0.0, 1.0)[:, None]  # a cylinder's offsets: no z
             here = pred.X_free[0, :3] - pred.DX_free[0, :3]  # x(k)'s position
-            d_here = here[None, None, :] - centres
-            d_here[..., 2] *= horizontal
-            gap = np.linalg.norm(d_here, axis=-1).min(axis=1) - radius - self.grow
+            times, centres, d_here, gap = self._gaps(here, self.t)
             near = np.flatnonzero(gap <= self.reach)
             chosen = near[np.argsort(gap[near], kind="stable")][:K]
             if len(chosen):
@@ -164,6 +159,28 @@ class ObstacleRows:
         out = (normals, rhs, active)
         self._cached = (self._token, out)
         return out
+
+    def _gaps(self, here: Array, t: float) -> tuple[Array, Array, Array, Array]:
+        """The stages' times (N,) after ``t``, s, the obstacles' centres at them (M, N, 3),
+        ``here``'s offsets from them (M, N, 3; horizontal for a cylinder) and the least
+        distance of each inflated surface from ``here`` over the horizon (M,), m."""
+        c0, vel, radius, cyl, _ = self._arrays()
+        times = t + self.Ts * np.arange(1, self.N + 1)
+        centres = c0[:, None, :] + times[None, :, None] * vel[:, None, :]  # (M, N, 3)
+        horizontal = np.where(cyl, 0.0, 1.0)[:, None]  # a cylinder's offsets: no z
+        d_here = here[None, None, :] - centres
+        d_here[..., 2] *= horizontal
+        gap = np.linalg.norm(d_here, axis=-1).min(axis=1) - radius - self.grow
+        return times, centres, d_here, gap
+
+    def in_reach(self, t: float, p: Array) -> int:
+        """How many obstacles are in reach at time ``t`` (s) of a vehicle at ``p`` (3,),
+        m: those `geometry` takes while there are at most ``K`` (it takes the nearest
+        ``K``)."""
+        if not len(self.obstacles):
+            return 0
+        gap = self._gaps(np.asarray(p, dtype=float), float(t))[3]
+        return int(np.count_nonzero(gap <= self.reach))
 
     def _compiled_geometry(self, ks: ObstacleKernels, pred: CondensedPrediction,
                            normals: Array, rhs: Array, active: Array) -> None:
