@@ -176,7 +176,7 @@ def test_bench_of_the_bluerov2_heavy_reports_both_paths(tmp_path, monkeypatch):
     assert result.exit_code == 0, result.output
     assert "(BlueROV2 Heavy, 8 thrusters)" in result.output and "|ΔF|" in result.output
     report = json.loads(out.read_text())
-    assert report["report_version"] == 3
+    assert report["report_version"] == 4
     assert report["scenario"]["vehicle"] == "BlueROV2 Heavy"
     assert report["scenario"]["thrusters"] == 8
     labels = [v["label"] for v in report["variants"]]

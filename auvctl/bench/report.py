@@ -9,7 +9,10 @@ Layout versions: 1 timed the plant against a plain numpy RK4 written for the ben
 2 times it against the numpy reference path of the plant (``ratio_to_numpy``), the rest
 unchanged; 3 adds the scenario's ``vehicle`` and ``thrusters`` (their number, 0 without),
 and for a vehicle with thrusters the agreement is of their forces ``F`` (N, relative to
-each thruster's larger bound), the controller's input.
+each thruster's larger bound), the controller's input; 4 adds the scenario's
+``obstacles`` (their number) and ``max_in_reach`` (0 without obstacles) and the replay's
+``in_reach`` (how many obstacles are in reach of the horizon per replayed row; null
+without obstacles).
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ import numpy as np
 from auvctl.bench.variants import Skipped
 
 #: version of the JSON report's layout
-REPORT_VERSION = 3
+REPORT_VERSION = 4
 #: relative |tau| (or |F|) agreement asked of a faster solver option (docs/speed.md)
 AGREEMENT_TOLERANCE = 1e-3
 REPLAY_NOTE = ("step 0 (compile) is reported as first_step_ms and left out of the "
@@ -297,7 +300,8 @@ class MachineInfo(Figures):
 class ScenarioInfo(Figures):
     """The benchmarked scenario: name, source, overrides, ``Ts`` (s), steps, controller
     type, the ``[solver]`` settings, the vehicle's name and its number of thrusters (0:
-    driven by ``tau``)."""
+    driven by ``tau``), the number of obstacles and ``avoidance.max_in_reach`` (0 without
+    obstacles)."""
 
     name: str
     source: str
@@ -308,11 +312,32 @@ class ScenarioInfo(Figures):
     solver: dict[str, Any]
     vehicle: str = ""
     thrusters: int = 0
+    obstacles: int = 0
+    max_in_reach: int = 0
+
+
+@dataclass
+class InReach(Figures):
+    """How many obstacles are in reach of the horizon per replayed row (from the logged
+    state, `auvctl.controller.obstacle_rows.ObstacleRows.in_reach`): median, least and
+    most, and the rows with 0, 1, 2, ... in reach."""
+
+    median: float
+    min: int
+    max: int
+    rows: list[int]
+
+    @classmethod
+    def of(cls, counts: np.ndarray) -> InReach:
+        counts = np.asarray(counts, dtype=np.int64)
+        return cls(median=float(np.median(counts)), min=int(counts.min()),
+                   max=int(counts.max()), rows=np.bincount(counts).tolist())
 
 
 @dataclass
 class ReplayInfo(Figures):
-    """The replayed log, whether it was reused, its rows, timed steps and rows per phase."""
+    """The replayed log, whether it was reused, its rows, timed steps and rows per phase,
+    and with obstacles how many are in reach per row (`InReach`)."""
 
     log: str
     reused: bool
@@ -321,6 +346,7 @@ class ReplayInfo(Figures):
     timed_steps: int
     phases: dict[str, int]
     note: str = REPLAY_NOTE
+    in_reach: InReach | None = None
 
 
 @dataclass

@@ -8,11 +8,13 @@ from pathlib import Path
 
 import numpy as np
 
+from auvctl.bench.cases import PILLAR_CASES, pillar_case
 from auvctl.bench.machine import load_average, machine_info
 from auvctl.bench.plant import plant_timing
 from auvctl.bench.replay import Progress, ReplayData, ReplayRun, load_replay, replay_variant
 from auvctl.bench.report import (
     BenchReport,
+    InReach,
     RepeatFigures,
     ReplayInfo,
     ScenarioInfo,
@@ -20,7 +22,7 @@ from auvctl.bench.report import (
     VariantResult,
 )
 from auvctl.bench.stats import PHASES, agreement, median_over_repeats, run_statistics
-from auvctl.bench.variants import Variant, bench_variants, resolve_solvers
+from auvctl.bench.variants import Variant, bench_variants, resolve_solvers, runnable_variants
 from auvctl.bench.whole import run_shares, simulate_subprocess
 from auvctl.errors import InputError, Problem
 from auvctl.log import load_scenario_or_log
@@ -31,8 +33,11 @@ DEFAULT_SCENARIO = "case1_spiral"
 
 def load_bench_scenario(scenario: str | None, overrides: Sequence[str] = (),
                         from_log: str | Path | None = None) -> LoadedScenario:
-    """The scenario to bench: by name or path (default `DEFAULT_SCENARIO`), or the one
-    stored in ``from_log``."""
+    """The scenario to bench: by name or path (default `DEFAULT_SCENARIO`), one of the
+    bench's cases among obstacles (`auvctl.bench.cases.PILLAR_CASES`, when no file of that
+    name exists), or the one stored in ``from_log``."""
+    if from_log is None and scenario in PILLAR_CASES and not Path(scenario).exists():
+        return pillar_case(scenario, list(overrides))
     return load_scenario_or_log(scenario or DEFAULT_SCENARIO, overrides, from_log)
 
 
@@ -106,14 +111,32 @@ def _scenario_info(loaded: LoadedScenario) -> ScenarioInfo:
                         Ts=s.simulation.Ts, steps=s.simulation.steps,
                         controller=s.controller.type,
                         solver=s.solver.model_dump(mode="json"), vehicle=vehicle.name,
-                        thrusters=0 if vehicle.thrusters is None else vehicle.thrusters.n)
+                        thrusters=0 if vehicle.thrusters is None else vehicle.thrusters.n,
+                        obstacles=len(s.obstacles),
+                        max_in_reach=s.avoidance.max_in_reach if s.obstacles else 0)
+
+
+def in_reach_counts(replay: ReplayData) -> np.ndarray | None:
+    """How many obstacles are in reach of the horizon at each replayed row, from its
+    logged state (`ObstacleRows.in_reach`); None without obstacles."""
+    from auvctl.controller.factory import obstacle_rows
+    from auvctl.vehicle import load_vehicle
+
+    s = replay.loaded.scenario
+    if not s.obstacles:
+        return None
+    rows = obstacle_rows(s, load_vehicle(s.vehicle))
+    Ts = s.simulation.Ts
+    return np.array([rows.in_reach(k * Ts, replay.x[k, :3]) for k in range(replay.n)])
 
 
 def _replay_info(replay: ReplayData, from_log: bool) -> ReplayInfo:
+    counts = in_reach_counts(replay)
     return ReplayInfo(log=replay.source, reused=replay.reused, from_log=from_log,
                       rows=replay.n, timed_steps=replay.n - 1,
                       phases={p: replay.phases.count(p) for p in PHASES
-                              if p in replay.phases})
+                              if p in replay.phases},
+                      in_reach=None if counts is None else InReach.of(counts))
 
 
 def _time_whole_runs(report: BenchReport, loaded: LoadedScenario, rows: int,
@@ -192,8 +215,11 @@ def run_bench(
     loaded = load_bench_scenario(scenario, overrides, from_log)
     s = loaded.scenario
     usable, skipped = resolve_solvers(solvers or [s.solver.name])
-    variants = bench_variants(usable, formulations or [s.solver.formulation],
-                              interfaces or [s.solver.interface])
+    variants, unrunnable = runnable_variants(s, bench_variants(
+        usable, formulations or [s.solver.formulation], interfaces or [s.solver.interface]))
+    skipped += unrunnable
+    if not variants:
+        raise InputError(loaded.origin, [Problem(sk.solver, sk.reason) for sk in unrunnable])
     machine = machine_info()
     replay = load_replay(loaded, from_log, steps, cache_dir, progress)
     runs = _replay_all(replay, variants, repeat, progress)

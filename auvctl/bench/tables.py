@@ -140,6 +140,10 @@ def print_report(report: BenchReport, path: Path, console: Console) -> None:
                   f"steps ({escape(phases)}) replayed from {escape(r.log)}"
                   f"{' (reused)' if r.reused else ''}, repeat {report.repeat}",
                   soft_wrap=True)
+    if r.in_reach is not None:
+        ir = r.in_reach
+        console.print(f"obstacles: {sc.obstacles} (max_in_reach {sc.max_in_reach}); in reach "
+                      f"per row: median {ir.median:g}, {ir.min} to {ir.max}", soft_wrap=True)
     _print_tables(report, console)
     _print_whole_runs(report, console)
     load = m.load_average or []

@@ -133,6 +133,26 @@ def bench_variants(solvers: Sequence[str], formulations: Sequence[str],
     return out
 
 
+def runnable_variants(s: Scenario, variants: Sequence[Variant]
+                      ) -> tuple[list[Variant], list[Skipped]]:
+    """The variants whose scenario (`variant_scenario`) validates, and the others as
+    `Skipped` (named by their label) with the first of their problems: e.g. the sparse
+    QPs of a scenario with obstacles while only the condensed ones carry them."""
+    from pydantic import ValidationError
+
+    keep, skipped = [], []
+    for v in variants:
+        try:
+            Scenario.model_validate(variant_scenario(s, v).model_dump())
+        except ValidationError as exc:
+            err = exc.errors()[0]
+            where = ".".join(str(p) for p in err["loc"])
+            skipped.append(Skipped(v.label, f"{where}: {err['msg']}" if where else err["msg"]))
+            continue
+        keep.append(v)
+    return keep, skipped
+
+
 def variant_scenario(s: Scenario, v: Variant) -> Scenario:
     """``s`` with its solver, formulation and interface replaced by ``v``'s.
 

@@ -90,6 +90,8 @@ EPILOG = (
     "auvctl bench case2_test1 --set simulation.duration=30 --no-simulate\n\n"
     "auvctl bench bluerov2_station --solvers clarabel,daqp --formulation both "
     "--interface both --repeat 3   (the BlueROV2 Heavy, eight thrusters)\n\n"
+    "auvctl bench case1_pillars10 --solvers clarabel,daqp --formulation condensed "
+    "--interface both   (10 obstacles in reach)\n\n"
     "auvctl bench --from-log outputs/case1_spiral.h5 --steps 500 --solvers daqp "
     "--formulation condensed"
 )
@@ -97,7 +99,9 @@ EPILOG = (
 
 ScenarioArg = Annotated[
     str | None,
-    typer.Argument(metavar="SCENARIO", help="Scenario TOML file or shipped name. "
+    typer.Argument(metavar="SCENARIO", help="Scenario TOML file or shipped name, or "
+                   "one of the bench's cases among obstacles: case1_pillars3, "
+                   "case1_pillars10 (Case 1 with 3 or 10 pillars in reach at most steps). "
                    "Default: case1_spiral.", show_default=False),
 ]
 SolversOption = Annotated[
