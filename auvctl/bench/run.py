@@ -215,7 +215,7 @@ def run_bench(
     loaded = load_bench_scenario(scenario, overrides, from_log)
     s = loaded.scenario
     usable, skipped = resolve_solvers(solvers or [s.solver.name])
-    variants, unrunnable = runnable_variants(s, bench_variants(
+    variants, unrunnable = runnable_variants(loaded, bench_variants(
         usable, formulations or [s.solver.formulation], interfaces or [s.solver.interface]))
     skipped += unrunnable
     if not variants:

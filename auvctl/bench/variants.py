@@ -21,7 +21,7 @@ from auvctl.controller.solvers import (
     combination_exists,
 )
 from auvctl.errors import InputError, Problem
-from auvctl.scenario import Scenario
+from auvctl.scenario import LoadedScenario, Scenario
 
 #: the path every other option is compared with (docs/speed.md: Clarabel, sparse, CVXPY)
 REFERENCE_SOLVER, REFERENCE_FORMULATION = DEFAULT_SOLVER, DEFAULT_FORMULATION
@@ -133,21 +133,28 @@ def bench_variants(solvers: Sequence[str], formulations: Sequence[str],
     return out
 
 
-def runnable_variants(s: Scenario, variants: Sequence[Variant]
+def runnable_variants(loaded: LoadedScenario, variants: Sequence[Variant]
                       ) -> tuple[list[Variant], list[Skipped]]:
-    """The variants whose scenario (`variant_scenario`) validates, and the others as
-    `Skipped` (named by their label) with the first of their problems: e.g. the sparse
-    QPs of a scenario with obstacles while only the condensed ones carry them."""
-    from pydantic import ValidationError
+    """The variants whose scenario validates (the scenario's text with its ``[solver]``
+    as `variant_scenario` sets it), and the others as `Skipped` (named by their label)
+    with the first of their problems: e.g. the sparse QPs of a scenario with obstacles
+    while only the condensed ones carry them."""
+    from auvctl.scenario import scenario_from_dict
+    from auvctl.validation import parse_toml
 
     keep, skipped = [], []
     for v in variants:
+        data = parse_toml(loaded.text, loaded.source)
+        solver = {k: val for k, val in data.get("solver", {}).items() if k != "preset"}
+        if v.solver != loaded.scenario.solver.name.upper():
+            solver.pop("options", None)
+        data["solver"] = {**solver, "name": v.solver, "formulation": v.formulation,
+                          "interface": v.interface}
         try:
-            Scenario.model_validate(variant_scenario(s, v).model_dump())
-        except ValidationError as exc:
-            err = exc.errors()[0]
-            where = ".".join(str(p) for p in err["loc"])
-            skipped.append(Skipped(v.label, f"{where}: {err['msg']}" if where else err["msg"]))
+            scenario_from_dict(data, loaded.source)
+        except InputError as exc:
+            p = exc.problems[0]
+            skipped.append(Skipped(v.label, f"{p.key}: {p.message}" if p.key else p.message))
             continue
         keep.append(v)
     return keep, skipped
