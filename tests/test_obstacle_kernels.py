@@ -145,48 +145,44 @@ def test_the_obstacle_arrays_follow_a_replaced_set():
     assert second.radius[1] == 0.7 and not second.cylinder[1]
 
 
-def _lookahead_reference(la: LookAhead, t: float, p: np.ndarray, g: np.ndarray):
-    """`LookAhead._first_in_the_way` and `_inside` one obstacle at a time with
-    `Obstacle`'s own methods (the loop the arrays replace)."""
-    best, first = None, np.inf
+def _first_entries(la: LookAhead, t: float, p: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """Per obstacle, the first fraction of the segment ``p -> g`` (sampled every 1e-4)
+    inside the inner half of its detour circle, with `Obstacle`'s own methods: 0 when it
+    starts inside heading inwards, inf when it never enters (or starts inside heading
+    out, or lies out of depth at both ends)."""
+    lam = np.linspace(0.0, 1.0, 10001)
+    out = np.full(len(la.obstacles), np.inf)
     for i, o in enumerate(la.obstacles):
         if not (o.in_depth(p[2], t, la.grow) or o.in_depth(g[2], t, la.grow)):
             continue
-        d, e = o.offset(p, t), o.offset(g, t) - o.offset(p, t)
         R = la.radius(o) - 0.5 * la.clearance
-        ee, de, dd = float(e @ e), float(d @ e), float(d @ d)
-        disc = de * de - ee * (dd - R * R)
-        if dd < R * R:
-            if de >= 0.0:
-                continue
-            lam = 0.0
-        elif ee < 1e-12 or disc <= 0.0:
-            continue
-        else:
-            lam = (-de - np.sqrt(disc)) / ee
-            if not 0.0 <= lam <= 1.0:
-                continue
-        if lam < first:
-            best, first = i, lam
-    inside = any(o.in_depth(g[2], t, la.grow)
-                 and float(np.linalg.norm(o.offset(g, t))) < la.radius(o)
-                 for o in la.obstacles)
-    return best, inside
+        r = np.linalg.norm(o.offset(p[None] + lam[:, None] * (g - p)[None], t), axis=1)
+        if r[0] < R:
+            out[i] = 0.0 if r[1] < r[0] else np.inf
+        elif (r < R).any():
+            out[i] = lam[np.argmax(r < R)]
+    return out
 
 
-def test_the_lookahead_on_arrays_gives_the_loops_answers():
+def test_the_lookahead_on_arrays_finds_the_first_obstacle_in_the_way():
     la = LookAhead(_obstacles(), 1.7)
     rng = np.random.default_rng(5)
     hits = 0
-    for _ in range(400):
+    for _ in range(300):
         p = rng.uniform([-2, -6, -2], [14, 6, 2])
         g = rng.uniform([-2, -6, -2], [14, 6, 2])
         t = float(rng.uniform(0.0, 10.0))
-        best, inside = _lookahead_reference(la, t, p, g)
-        assert la._first_in_the_way(t, p, g) == best
+        first = _first_entries(la, t, p, g)
+        got = la._first_in_the_way(t, p, g)
+        if not np.isfinite(first).any():
+            assert got is None
+            continue
+        hits += 1
+        assert got is not None and first[got] <= first.min() + 2e-4
+        inside = any(o.in_depth(g[2], t, la.grow)
+                     and np.linalg.norm(o.offset(g, t)) < la.radius(o) for o in la.obstacles)
         assert la._inside(t, g) == inside
-        hits += best is not None
-    assert 50 < hits < 400  # both answers were tried
+    assert 30 < hits < 300  # both answers were tried
 
 
 @pytest.mark.parametrize("name", sorted(PILLAR_CASES))

@@ -107,37 +107,9 @@ def _geometry(c0, vel, radius, cyl, zr, t, Ts, grow, reach, X, DX0, Gx, plan, ta
     here = np.empty(3)
     for c in range(3):
         here[c] = X[0, c] - DX0[c]
-    # the least distance of each obstacle's inflated surface from x(k)'s position
     gap = np.empty(M)
-    for i in range(M):
-        h = 0.0 if cyl[i] else 1.0
-        best = np.inf
-        for j in range(N):
-            tj = t + Ts * (j + 1)
-            a = here[0] - (c0[i, 0] + tj * vel[i, 0])
-            b = here[1] - (c0[i, 1] + tj * vel[i, 1])
-            z = (here[2] - (c0[i, 2] + tj * vel[i, 2])) * h
-            d = math.sqrt(a * a + b * b + z * z)
-            if d != d or best != best:
-                best = np.nan  # as numpy's min
-            elif d < best:
-                best = d
-        gap[i] = best - radius[i] - grow
-    # the nearest K in reach, in order of their gaps (ties: the lower index first)
-    taken = np.zeros(M, dtype=np.bool_)
-    n_c = 0
-    for k in range(K):
-        pick = -1
-        for i in range(M):
-            if taken[i] or not gap[i] <= reach:
-                continue
-            if pick < 0 or gap[i] < gap[pick]:
-                pick = i
-        if pick < 0:
-            break
-        taken[pick] = True
-        slots[k] = pick
-        n_c += 1
+    _gaps(c0, vel, radius, cyl, t, Ts, grow, here, N, gap)
+    n_c = _nearest(gap, reach, slots)
     if n_c == 0:
         return 0
     _points(X, Gx, plan, tau_scale, pts)
@@ -167,6 +139,46 @@ def _geometry(c0, vel, radius, cyl, zr, t, Ts, grow, reach, X, DX0, Gx, plan, ta
                 active[k, j] = (z >= zr[i, 0] + shift - grow) and (z <= zr[i, 1] + shift + grow)
             else:
                 active[k, j] = True
+    return n_c
+
+
+def _gaps(c0, vel, radius, cyl, t, Ts, grow, here, N, gap):  # pragma: no cover - compiled
+    """Into ``gap`` (M,): the least distance (m) of each obstacle's inflated surface from
+    ``here`` over the ``N`` stages after ``t`` (horizontal for a cylinder)."""
+    for i in range(radius.shape[0]):
+        h = 0.0 if cyl[i] else 1.0
+        best = np.inf
+        for j in range(N):
+            tj = t + Ts * (j + 1)
+            a = here[0] - (c0[i, 0] + tj * vel[i, 0])
+            b = here[1] - (c0[i, 1] + tj * vel[i, 1])
+            z = (here[2] - (c0[i, 2] + tj * vel[i, 2])) * h
+            d = math.sqrt(a * a + b * b + z * z)
+            if d != d or best != best:
+                best = np.nan  # as numpy's min
+            elif d < best:
+                best = d
+        gap[i] = best - radius[i] - grow
+
+
+def _nearest(gap, reach, slots):  # pragma: no cover - compiled
+    """The obstacles with ``gap <= reach``, the nearest first (ties: the lower index),
+    into ``slots`` (K,); returns how many."""
+    M = gap.shape[0]
+    taken = np.zeros(M, dtype=np.bool_)
+    n_c = 0
+    for k in range(slots.shape[0]):
+        pick = -1
+        for i in range(M):
+            if taken[i] or not gap[i] <= reach:
+                continue
+            if pick < 0 or gap[i] < gap[pick]:
+                pick = i
+        if pick < 0:
+            break
+        taken[pick] = True
+        slots[k] = pick
+        n_c += 1
     return n_c
 
 
