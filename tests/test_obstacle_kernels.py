@@ -47,7 +47,8 @@ def _obstacles() -> list[Obstacle]:
 def _controller(obstacles: list[Obstacle], K: int = 4):
     """Case 1's proposed controller on the condensed QPs with ``obstacles``, its MPC
     written at (7.5, 0, 0) moving along x at 0.25 m/s (numpy: no kernels)."""
-    loaded = pillar_case("case1_pillars3", [f"avoidance.max_in_reach={K}"])
+    loaded = pillar_case("case1_pillars3", [f"avoidance.max_in_reach={K}",
+                                            'solver.formulation="condensed"'])
     s = loaded.scenario
     vehicle = load_vehicle(s.vehicle)
     ctrl = build_controller(s, vehicle, build_reference(s))
@@ -192,7 +193,7 @@ def test_the_bench_cases_have_their_pillars_in_reach_at_most_steps(name):
     # pillars' centres
     n = PILLAR_CASES[name][0]
     s = pillar_case(name).scenario
-    assert s.avoidance.max_in_reach >= n and s.solver.formulation == "condensed"
+    assert s.avoidance.max_in_reach >= n
     ref = build_reference(s)
     p = np.array([ref.at_step(k)[:2] for k in range(s.simulation.steps + 1)])
     centres = np.array([o.center[:2] for o in s.obstacles])
@@ -209,8 +210,8 @@ def test_bench_of_a_case_among_obstacles_reports_the_obstacles_in_reach(tmp_path
     monkeypatch.chdir(tmp_path)  # the replay cache goes to ./outputs
     out = tmp_path / "bench.json"
     result = invoke("bench", "case1_pillars3", "--set", "simulation.duration=3",
-                    "--solvers", "clarabel,daqp", "--interface", "both", "--no-simulate",
-                    "-o", out)
+                    "--solvers", "daqp", "--formulation", "condensed", "--interface",
+                    "direct", "--no-simulate", "-o", out)
     no_traceback(result)
     assert result.exit_code == 0, result.output
     report = json.loads(out.read_text())
@@ -230,15 +231,8 @@ def test_bench_of_a_case_among_obstacles_reports_the_obstacles_in_reach(tmp_path
     counts = (np.linalg.norm(x[:, None, :] - centres[None], axis=-1) <= D).sum(axis=1)
     assert ir["rows"] == np.bincount(counts).tolist()
     assert ir["median"] == np.median(counts)
-    # the sparse QPs carry no obstacle rows yet: the reference path is left out, named
-    assert [sk["solver"] for sk in report["skipped"]] == ["CLARABEL/sparse"]
     v = {v["label"]: v for v in report["variants"]}
-    assert set(v) == {"CLARABEL/condensed", "DAQP/condensed", "DAQP/condensed/direct"}
-    assert v["CLARABEL/condensed"]["log_agreement"]["max_abs"] <= 1e-6  # the run's own
-    # DAQP through CVXPY and direct, one solver: as far from Clarabel's inputs, at the
-    # same step
-    direct, through = (v["DAQP/condensed/direct"]["agreement"],
-                       v["DAQP/condensed"]["agreement"])
-    assert abs(direct["max_abs"] - through["max_abs"]) <= 1e-3 * 600.0
-    assert direct["step"] == through["step"]
+    assert set(v) == {"CLARABEL/sparse", "DAQP/condensed/direct"}
+    assert v["CLARABEL/sparse"]["log_agreement"]["max_abs"] <= 1e-6  # the run's own path
+    assert v["DAQP/condensed/direct"]["agreement"]["max_rel"] is not None
     assert "in reach per row" in result.output

@@ -16,10 +16,10 @@ docking) with its obstacles replaced by vertical pillars spanning every depth:
 The pillars stay clear of the path (the ring 2.3 m or 2.0 m of clearance beyond the
 inflated surface; the docking line passes between the pose's pillars), so the runs do
 what Case 1 does and the rows are mostly inactive: the step times show what the rows cost.
-``avoidance.max_in_reach`` is 4 (the default) for 3 and 10 for 10. The cases use the
-condensed QPs (``solver.formulation = "condensed"``; Clarabel through CVXPY is their
-default path, DAQP direct their fast one). `auvctl.bench.stats.in_reach` counts, per
-replayed step, how many obstacles are in reach.
+``avoidance.max_in_reach`` is 4 (the default) for 3 and 10 for 10; the solver is the
+default (Clarabel on the sparse QPs through CVXPY; ``--set solver.preset=fast`` or the
+bench's variants for the others). `auvctl.bench.run.in_reach_counts` counts, per replayed
+row, how many obstacles are in reach.
 """
 
 from __future__ import annotations
@@ -74,7 +74,7 @@ def pillar_case(name: str, overrides: list[str] | None = None) -> LoadedScenario
     """
     n, ring, radius = PILLAR_CASES[name]
     data = read_toml(resolve_scenario_path(BASE))
-    base = scenario_from_dict(data, BASE, ["solver.formulation=\"condensed\""]).scenario
+    base = scenario_from_dict(data, BASE).scenario
     ref = base.reference
     # the spiral's end (t_end) and the docking pose: the line the vehicle docks along
     a_end = ref.omega * ref.t_end
@@ -95,5 +95,4 @@ def pillar_case(name: str, overrides: list[str] | None = None) -> LoadedScenario
                          for c in centres]
     avoidance["max_in_reach"] = max(4, n)
     data["avoidance"] = avoidance
-    data.setdefault("solver", {})["formulation"] = "condensed"
     return scenario_from_dict(data, f"{name} (the bench's case from {BASE})", overrides or [])
