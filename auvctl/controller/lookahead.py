@@ -103,7 +103,7 @@ class LookAhead:
         #: time y^d gets clear), kept while it stays clear
         self._exit: tuple[float, Array, float] | None = None
         self._arrays_of = ArraysOf()  # the obstacles as arrays, rebuilt when they change
-        self._lists: tuple | None = None
+        self._radii: tuple | None = None
 
     def radius(self, o: Obstacle) -> float:
         """The detour circle's radius for ``o``, m."""
@@ -156,23 +156,21 @@ class LookAhead:
 
     def _inside(self, t: float, q: Array) -> bool:
         """Whether ``q`` (m) lies inside a detour circle at time ``t`` (s)."""
-        arr, (cyl, zlo, zhi, vz) = self._prepared()
-        if not cyl:
+        arr, radii = self._prepared()
+        if not len(radii):
             return False
-        d = self._offsets(arr, t, np.asarray(q, dtype=float)[None])[0]
-        dist = np.sqrt(_row_dots(d, d)).tolist()
-        z = float(q[2])
-        return any(self._in_depth(cyl[i], zlo[i], zhi[i], vz[i], z, t)
-                   and dist[i] < self.radius_of(arr, i) for i in range(len(cyl)))
+        q = np.asarray(q, dtype=float)
+        d = self._offsets(arr, t, q[None])[0]
+        return bool(np.any(self._in_depth(arr, q[2:3], t)[0]
+                           & (np.sqrt(_row_dots(d, d)) < radii)))
 
-    def _prepared(self) -> tuple[ObstacleArrays, tuple[list, list, list, list]]:
-        """The obstacles as arrays, and their cylinder flags, depth spans and vertical
-        speeds as lists (for the per-obstacle tests in floats); rebuilt when they change."""
+    def _prepared(self) -> tuple[ObstacleArrays, Array]:
+        """The obstacles as arrays and their detour circles' radii (M,), m (`radius`);
+        rebuilt when they change."""
         arr = self._arrays_of(self.obstacles)
-        if self._lists is None or self._lists[0] is not arr:
-            self._lists = (arr, (arr.cylinder.tolist(), arr.z_range[:, 0].tolist(),
-                                 arr.z_range[:, 1].tolist(), arr.velocity[:, 2].tolist()))
-        return self._lists
+        if self._radii is None or self._radii[0] is not arr:
+            self._radii = (arr, arr.radius + self.grow + self.clearance)
+        return self._radii
 
     @staticmethod
     def _offsets(arr: ObstacleArrays, t: float, points: Array) -> Array:
@@ -182,17 +180,14 @@ class LookAhead:
         d[:, arr.cylinder, 2] = 0.0
         return d
 
-    def _in_depth(self, cyl: bool, zlo: float, zhi: float, vz: float, z: float,
-                  t: float) -> bool:
-        """`Obstacle.in_depth` of depth ``z`` (m) at time ``t`` (s), in floats."""
-        if not cyl:
-            return True
-        dz = t * vz
-        return z >= zlo + dz - self.grow and z <= zhi + dz + self.grow
-
-    def radius_of(self, arr: ObstacleArrays, i: int) -> float:
-        """`radius` of obstacle ``i`` of ``arr``, m."""
-        return float(arr.radius[i]) + self.grow + self.clearance
+    def _in_depth(self, arr: ObstacleArrays, z: Array, t: float) -> Array:
+        """`Obstacle.in_depth` of each of the depths ``z`` (P,), m, at time ``t`` (s), for
+        every obstacle (P, M)."""
+        dz = t * arr.velocity[:, 2]
+        z = np.asarray(z, dtype=float)[:, None]
+        within = ((z >= arr.z_range[:, 0] + dz - self.grow)
+                  & (z <= arr.z_range[:, 1] + dz + self.grow))
+        return within | ~arr.cylinder
 
     def _clear_goal(self, t: float, goal: Array,
                     future: Callable[[int], tuple[float, Array]] | None
@@ -219,55 +214,51 @@ class LookAhead:
         return goal, t
 
     def _first_in_the_way(self, t: float, p: Array, g: Array) -> int | None:
-        """The obstacle whose detour circle the segment ``p -> g`` enters first (the
-        offsets and their products for all obstacles at once)."""
-        arr, (cyl, zlo, zhi, vz) = self._prepared()
-        M = len(cyl)
-        if not M:
+        """The obstacle whose detour circle the segment ``p -> g`` enters first (all
+        obstacles at once: the numbers of one at a time, each an IEEE operation)."""
+        arr, radii = self._prepared()
+        if not len(radii):
             return None
-        D = self._offsets(arr, t, np.array((p, g), dtype=float))  # from the centres
+        pg = np.array((p, g), dtype=float)
+        D = self._offsets(arr, t, pg)  # from the centres
         d = D[0]
         e = D[1] - d
-        products = _row_dots(np.concatenate((e, d, d)), np.concatenate((e, e, d))).tolist()
-        best, first = None, np.inf
-        for i in range(M):
-            if not (self._in_depth(cyl[i], zlo[i], zhi[i], vz[i], float(p[2]), t)
-                    or self._in_depth(cyl[i], zlo[i], zhi[i], vz[i], float(g[2]), t)):
-                continue
-            # |d + lam e| = R: the segment's entry into the circle of the detour's inner
-            # half (0: it starts inside and heads no farther out)
-            R = self.radius_of(arr, i) - 0.5 * self.clearance
-            ee, de, dd = products[i], products[M + i], products[2 * M + i]
-            disc = de * de - ee * (dd - R * R)
-            if dd < R * R:
-                if de >= 0.0:
-                    continue
-                lam = 0.0
-            elif ee < 1e-12 or disc <= 0.0:
-                continue
-            else:
-                lam = (-de - math.sqrt(disc)) / ee
-                if not 0.0 <= lam <= 1.0:
-                    continue
-            if lam < first:
-                best, first = i, lam
-        return best
+        ee, de, dd = _row_dots(e, e), _row_dots(d, e), _row_dots(d, d)
+        # |d + lam e| = R: the segment's entry into the circle of the detour's inner
+        # half (0: it starts inside and heads no farther out)
+        R = radii - 0.5 * self.clearance
+        disc = de * de - ee * (dd - R * R)
+        start_inside = dd < R * R
+        enters = ~start_inside & ~(ee < 1e-12) & (disc > 0.0)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            lam = np.where(enters, (-de - np.sqrt(np.where(enters, disc, 0.0)))
+                           / np.where(enters, ee, 1.0), 0.0)
+        hit = (self._in_depth(arr, pg[:, 2], t).any(axis=0)
+               & ((start_inside & ~(de >= 0.0))
+                  | (enters & (lam >= 0.0) & (lam <= 1.0))))
+        if not hit.any():
+            return None
+        idx = np.flatnonzero(hit)
+        return int(idx[np.argmin(lam[idx])])
 
     def _cluster(self, t: float, i: int) -> list[int]:
         """Obstacle ``i`` and every obstacle whose detour circle overlaps its, in a chain
-        (horizontally when either is a cylinder): passed round as one."""
+        (horizontally when either is a cylinder): passed round as one (the distances
+        from each member to all obstacles at once)."""
+        arr, radii = self._prepared()
+        centres = arr.center + t * arr.velocity
         out, todo = [i], [i]
+        member = np.zeros(len(radii), dtype=bool)
+        member[i] = True
         while todo:
-            a = self.obstacles[todo.pop()]
-            for j, b in enumerate(self.obstacles):
-                if j in out:
-                    continue
-                d = b.center_at(t) - a.center_at(t)
-                if "cylinder" in (a.shape, b.shape):
-                    d[2] = 0.0
-                if _norm(d) < self.radius(a) + self.radius(b):
-                    out.append(j)
-                    todo.append(j)
+            a = todo.pop()
+            d = centres - centres[a]
+            d[arr.cylinder | arr.cylinder[a], 2] = 0.0
+            near = (np.sqrt(_row_dots(d, d)) < radii[a] + radii) & ~member
+            for j in np.flatnonzero(near).tolist():
+                member[j] = True
+                out.append(j)
+                todo.append(j)
         return sorted(out)
 
     def _tangent(self, t: float, p: Array, o: Obstacle, side: Array) -> Array:

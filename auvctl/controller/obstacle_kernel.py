@@ -71,13 +71,13 @@ class ArraysOf:
 
     def __init__(self) -> None:
         self._held: tuple[Obstacle, ...] = ()
+        self._ids: list[int] = []
         self._arrays: ObstacleArrays | None = None
 
     def __call__(self, obstacles: Sequence[Obstacle]) -> ObstacleArrays:
-        held = self._held
-        if (self._arrays is None or len(obstacles) != len(held)
-                or any(a is not b for a, b in zip(obstacles, held, strict=True))):
-            self._held = tuple(obstacles)
+        ids = list(map(id, obstacles))
+        if self._arrays is None or ids != self._ids:
+            self._held, self._ids = tuple(obstacles), ids
             self._arrays = obstacle_arrays(self._held)
         return self._arrays
 
