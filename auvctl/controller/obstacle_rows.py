@@ -86,8 +86,8 @@ class ObstacleRows:
         """
         self.obstacles[:] = list(obstacles)
         self._cached = None
-        # the arrays are keyed by the obstacles' ids, which new objects may reuse
-        self._key = None
+        # the arrays are keyed by the obstacles' ids (held, so not reused): rebuilt anew
+        self._arrays_of = obstacle_kernel.ArraysOf()
         self.slots[:] = -1
 
     def begin_step(self, t: float, previous_plan: Array | None) -> None:
