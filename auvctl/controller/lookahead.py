@@ -18,11 +18,13 @@ Pure numpy: the controller's core without the solver stack.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from auvctl.controller.obstacle_kernel import ArraysOf, ObstacleArrays
 from auvctl.kinematics import Array
 from auvctl.obstacles import Obstacle
 
@@ -51,9 +53,21 @@ CROSSING_SPEED = 0.02
 MAX_DETOURS = 3
 
 
+def _norm(v: Array) -> float:
+    """``np.linalg.norm`` of a vector (its very number: the root of ``v @ v``), without
+    its overhead."""
+    return math.sqrt(float(v @ v))
+
+
 def _unit(v: Array) -> Array | None:
-    n = float(np.linalg.norm(v))
+    n = _norm(v)
     return None if n < 1e-9 else v / n
+
+
+def _row_dots(a: Array, b: Array) -> Array:
+    """The dot products of the rows of ``a`` and ``b`` (M, 3), each as ``a[i] @ b[i]``
+    (a stacked matrix product: the numbers of the one-obstacle products)."""
+    return np.matmul(a[:, None, :], b[:, :, None])[:, 0, 0]
 
 
 class LookAhead:
@@ -93,6 +107,8 @@ class LookAhead:
         #: the clear goal while y^d crosses an obstacle: (its time, its position, the
         #: time y^d gets clear), kept while it stays clear
         self._exit: tuple[float, Array, float] | None = None
+        self._arrays_of = ArraysOf()  # the obstacles as arrays, rebuilt when they change
+        self._radii: tuple | None = None
 
     def radius(self, o: Obstacle) -> float:
         """The detour circle's radius for ``o``, m."""
@@ -134,13 +150,13 @@ class LookAhead:
             return goal.copy()
         # the reference's pace: a little more than y^d covers in a horizon (at least
         # min_distance), so that the detour's longer way keeps up without running ahead
-        step = 0.0 if future is None else float(np.linalg.norm(future(1)[1] - goal))
+        step = 0.0 if future is None else _norm(future(1)[1] - goal)
         pace = max(self.min_distance, PACE * step * self.horizon_steps)
         if t_clear > t:  # y^d is inside an obstacle: reach its exit when y^d does
-            need = DETOUR_FACTOR * float(np.linalg.norm(target - p)) / (t_clear - t)
+            need = DETOUR_FACTOR * _norm(target - p) / (t_clear - t)
             pace = float(np.clip(AIM_LAG * need, MIN_PACE, pace))
         d = target - p
-        n = float(np.linalg.norm(d))
+        n = _norm(d)
         return target if n <= pace else p + d * (pace / n)
 
     def _near(self, t: float, p: Array) -> bool:
@@ -148,15 +164,51 @@ class LookAhead:
         then a vehicle far behind ``y^d`` catches up at the reference's pace, not at full
         speed (with the paper's constant-velocity terminal condition, the momentum of a
         catch-up can carry it past the rows)."""
-        return any(o.in_depth(p[2], t, self.grow + self.reach)
-                   and float(np.linalg.norm(o.offset(p, t))) < o.radius + self.grow + self.reach
-                   for o in self.obstacles)
+        arr, _ = self._prepared()
+        if not len(arr.radius):
+            return False
+        p = np.asarray(p, dtype=float)
+        d = self._offsets(arr, t, p[None])[0]
+        dz = t * arr.velocity[:, 2]
+        grow = self.grow + self.reach
+        depth = (((p[2] >= arr.z_range[:, 0] + dz - grow) & (p[2] <= arr.z_range[:, 1] + dz + grow))
+                 | ~arr.cylinder)
+        return bool(np.any(depth & (np.sqrt(_row_dots(d, d)) < arr.radius + grow)))
 
     def _inside(self, t: float, q: Array) -> bool:
         """Whether ``q`` (m) lies inside a detour circle at time ``t`` (s)."""
-        return any(o.in_depth(q[2], t, self.grow)
-                   and float(np.linalg.norm(o.offset(q, t))) < self.radius(o)
-                   for o in self.obstacles)
+        arr, radii = self._prepared()
+        if not len(radii):
+            return False
+        q = np.asarray(q, dtype=float)
+        d = self._offsets(arr, t, q[None])[0]
+        return bool(np.any(self._in_depth(arr, q[2:3], t)[0]
+                           & (np.sqrt(_row_dots(d, d)) < radii)))
+
+    def _prepared(self) -> tuple[ObstacleArrays, Array]:
+        """The obstacles as arrays and their detour circles' radii (M,), m (`radius`);
+        rebuilt when they change."""
+        arr = self._arrays_of(self.obstacles)
+        if self._radii is None or self._radii[0] is not arr:
+            self._radii = (arr, arr.radius + self.grow + self.clearance)
+        return self._radii
+
+    @staticmethod
+    def _offsets(arr: ObstacleArrays, t: float, points: Array) -> Array:
+        """`Obstacle.offset` of each of ``points`` (P, 3), m, at time ``t`` (s) from every
+        obstacle, (P, M, 3)."""
+        d = points[:, None, :] - (arr.center + t * arr.velocity)
+        d[:, arr.cylinder, 2] = 0.0
+        return d
+
+    def _in_depth(self, arr: ObstacleArrays, z: Array, t: float) -> Array:
+        """`Obstacle.in_depth` of each of the depths ``z`` (P,), m, at time ``t`` (s), for
+        every obstacle (P, M)."""
+        dz = t * arr.velocity[:, 2]
+        z = np.asarray(z, dtype=float)[:, None]
+        within = ((z >= arr.z_range[:, 0] + dz - self.grow)
+                  & (z <= arr.z_range[:, 1] + dz + self.grow))
+        return within | ~arr.cylinder
 
     def _clear_goal(self, t: float, goal: Array,
                     future: Callable[[int], tuple[float, Array]] | None
@@ -183,45 +235,51 @@ class LookAhead:
         return goal, t
 
     def _first_in_the_way(self, t: float, p: Array, g: Array) -> int | None:
-        """The obstacle whose detour circle the segment ``p -> g`` enters first."""
-        best, first = None, np.inf
-        for i, o in enumerate(self.obstacles):
-            if not (o.in_depth(p[2], t, self.grow) or o.in_depth(g[2], t, self.grow)):
-                continue
-            d, e = o.offset(p, t), o.offset(g, t) - o.offset(p, t)  # from the centre
-            # |d + lam e| = R: the segment's entry into the circle of the detour's inner
-            # half (0: it starts inside and heads no farther out)
-            R, ee, de = self.radius(o) - 0.5 * self.clearance, float(e @ e), float(d @ e)
-            disc = de * de - ee * (float(d @ d) - R * R)
-            if float(d @ d) < R * R:
-                if de >= 0.0:
-                    continue
-                lam = 0.0
-            elif ee < 1e-12 or disc <= 0.0:
-                continue
-            else:
-                lam = (-de - np.sqrt(disc)) / ee
-                if not 0.0 <= lam <= 1.0:
-                    continue
-            if lam < first:
-                best, first = i, lam
-        return best
+        """The obstacle whose detour circle the segment ``p -> g`` enters first (all
+        obstacles at once: the numbers of one at a time, each an IEEE operation)."""
+        arr, radii = self._prepared()
+        if not len(radii):
+            return None
+        pg = np.array((p, g), dtype=float)
+        D = self._offsets(arr, t, pg)  # from the centres
+        d = D[0]
+        e = D[1] - d
+        ee, de, dd = _row_dots(e, e), _row_dots(d, e), _row_dots(d, d)
+        # |d + lam e| = R: the segment's entry into the circle of the detour's inner
+        # half (0: it starts inside and heads no farther out)
+        R = radii - 0.5 * self.clearance
+        disc = de * de - ee * (dd - R * R)
+        start_inside = dd < R * R
+        enters = ~start_inside & ~(ee < 1e-12) & (disc > 0.0)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            lam = np.where(enters, (-de - np.sqrt(np.where(enters, disc, 0.0)))
+                           / np.where(enters, ee, 1.0), 0.0)
+        hit = (self._in_depth(arr, pg[:, 2], t).any(axis=0)
+               & ((start_inside & ~(de >= 0.0))
+                  | (enters & (lam >= 0.0) & (lam <= 1.0))))
+        if not hit.any():
+            return None
+        idx = np.flatnonzero(hit)
+        return int(idx[np.argmin(lam[idx])])
 
     def _cluster(self, t: float, i: int) -> list[int]:
         """Obstacle ``i`` and every obstacle whose detour circle overlaps its, in a chain
-        (horizontally when either is a cylinder): passed round as one."""
+        (horizontally when either is a cylinder): passed round as one (the distances
+        from each member to all obstacles at once)."""
+        arr, radii = self._prepared()
+        centres = arr.center + t * arr.velocity
         out, todo = [i], [i]
+        member = np.zeros(len(radii), dtype=bool)
+        member[i] = True
         while todo:
-            a = self.obstacles[todo.pop()]
-            for j, b in enumerate(self.obstacles):
-                if j in out:
-                    continue
-                d = b.center_at(t) - a.center_at(t)
-                if "cylinder" in (a.shape, b.shape):
-                    d[2] = 0.0
-                if float(np.linalg.norm(d)) < self.radius(a) + self.radius(b):
-                    out.append(j)
-                    todo.append(j)
+            a = todo.pop()
+            d = centres - centres[a]
+            d[arr.cylinder | arr.cylinder[a], 2] = 0.0
+            near = (np.sqrt(_row_dots(d, d)) < radii[a] + radii) & ~member
+            for j in np.flatnonzero(near).tolist():
+                member[j] = True
+                out.append(j)
+                todo.append(j)
         return sorted(out)
 
     def _tangent(self, t: float, p: Array, o: Obstacle, side: Array) -> Array:
@@ -234,7 +292,7 @@ class LookAhead:
         if s is None:
             s = _unit(np.cross(np.array([0.0, 0.0, 1.0]), u))
             s = s if s is not None else np.array([0.0, 1.0, 0.0])
-        D, R = float(np.linalg.norm(d)), self.radius(o)
+        D, R = _norm(d), self.radius(o)
         if D > R:
             a = np.arcsin(R / D)
             return np.cos(a) * u + np.sin(a) * s
@@ -256,7 +314,7 @@ class LookAhead:
         lateral = side if ahead is None else _unit(side - (side @ ahead) * ahead)
         lateral = side if lateral is None else lateral
         obs = [self.obstacles[m] for m in members]
-        if any(float(np.linalg.norm(b.offset(p, t))) < self.radius(b) for b in obs):
+        if any(_norm(b.offset(p, t)) < self.radius(b) for b in obs):
             # within the cluster's circles (between two of them, say): round the member that
             # reaches farthest toward the passing side; another's tangent may lead into it
             lead = max(obs, key=lambda b: float(b.center_at(t) @ lateral) + self.radius(b))
@@ -264,7 +322,7 @@ class LookAhead:
         else:  # outside them all: the most deflected tangent is the cluster's hull's
             tangents = [self._tangent(t, p, b, side) for b in obs]
             tangent = max(tangents, key=lambda v: float(v @ lateral))
-        out = p + max(float(np.linalg.norm(g - p)), self.min_distance) * tangent
+        out = p + max(_norm(g - p), self.min_distance) * tangent
         if o.shape == "cylinder":  # round a vertical pillar: horizontally, at y^d's depth
             out[2] = g[2]
         return out, members
@@ -291,14 +349,14 @@ class LookAhead:
         if o.shape == "cylinder":
             v[2] = 0.0
         v_perp = v - (v @ u) * u
-        if np.linalg.norm(v_perp) > CROSSING_SPEED:
-            return -v_perp / np.linalg.norm(v_perp)
+        if _norm(v_perp) > CROSSING_SPEED:
+            return -v_perp / _norm(v_perp)
         eh = _unit(e)
         if eh is not None:
             # the centre's offset from the line p -> goal, as seen from the vehicle
             off = u - (u @ eh) * eh
             s = _unit(-(off - (off @ u) * u))
-            if s is not None and np.linalg.norm(off) > 1e-3:
+            if s is not None and _norm(off) > 1e-3:
                 return s
         # head on: starboard of the line of sight in the horizontal plane (NED: z down)
         s = _unit(np.cross(np.array([0.0, 0.0, 1.0]), u))
@@ -313,7 +371,7 @@ class LookAhead:
             o = here.get(key)
             if o is None:  # no longer in the set (a ROS node deleted it)
                 del self.sides[key]
-            elif key not in near and float(np.linalg.norm(o.offset(p, t))) > 2.0 * self.radius(o):
+            elif key not in near and _norm(o.offset(p, t)) > 2.0 * self.radius(o):
                 del self.sides[key]
 
 
