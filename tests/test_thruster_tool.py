@@ -199,7 +199,7 @@ def test_every_figure_of_a_thruster_run_renders_without_the_tau_box(fault_log, t
 
     res = read_log(fault_log)
     figs = build_figures([res])
-    assert set(figs) == set(FIGURES) - {"fig10_estimate"}
+    assert set(figs) == set(FIGURES) - {"fig10_estimate", "fig12_clearance"}
     inputs = figs["fig5_inputs"]
     assert not [ln for ax in inputs.axes for ln in ax.lines if ln.get_gid() == "limit"]
     assert "T F" in inputs._suptitle.get_text()
