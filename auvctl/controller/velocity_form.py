@@ -331,19 +331,26 @@ class SparseObstacleBlock:
         self.block, self.pred, self.points = block, pred, points
         #: the slacks, one per slot, m (a plain variable with the row s >= 0: a
         #: nonnegative attribute would add a reduction the compiled fast path refuses)
+        #: the slacks in units of their L1 penalty (``sigma = slack_weight s``, one per
+        #: slot; a plain variable with the row sigma >= 0: a nonnegative attribute would
+        #: add a reduction the compiled fast path refuses). In metres the rows' column
+        #: would be 1 against an L1 cost of 1e3: Clarabel failed on one governor in ten
+        #: near a ring of pillars; in penalty units both are order one
+        self.scale = float(block.weight)
         self.s = cp.Variable(K, name="obstacle_slack")
         self.normals = cp.Parameter(K * N * 3, name="obstacle_normals")
         self.rhs = cp.Parameter(K * N, name="obstacle_rhs")  # rhs - n^T eta_ref, m
         self._S = pred.position_map()
         tile = sp.csr_array(np.tile(self._S, (K, 1)))  # the positions once per slot
         sums = sp.csr_array(np.kron(np.eye(K * N), np.ones((1, 3))))
-        per_slot = sp.csr_array(np.kron(np.eye(K), np.ones((N, 1))))
+        per_slot = sp.csr_array(np.kron(np.eye(K), np.ones((N, 1))) / self.scale)
         z = cp.hstack([pred.e_vec, pred.line_step])
         lhs = sums @ cp.multiply(self.normals, tile @ z)
         self.constraints = [lhs >= self.rhs - per_slot @ self.s, self.s >= 0]
         # the L1 weight per slot a parameter, `UNUSED_SLOT_WEIGHT` on an unused one
         self.weights = cp.Parameter(K, nonneg=True, name="obstacle_slack_weight")
-        self.cost = self.weights @ self.s + block.quadratic * cp.sum_squares(self.s)
+        self.cost = ((self.weights / self.scale) @ self.s
+                     + (block.quadratic / self.scale**2) * cp.sum_squares(self.s))
         self._n = np.zeros((K, N, 3))
         self._rhs = np.ones((K, N))
         self._active = np.zeros((K, N), dtype=bool)
@@ -368,7 +375,7 @@ class SparseObstacleBlock:
 
     def slack(self) -> Array:
         """The slacks of the last solution (K,), m."""
-        return np.asarray(self.s.value, dtype=float)
+        return np.asarray(self.s.value, dtype=float) / self.scale
 
     def block_state(self, tol: float = 1e-6) -> tuple[Array, Array]:
         """Of the last solution: per slot, the number of its rows that hold with equality
