@@ -146,8 +146,16 @@ class LookAhead:
             target, members = self._detour(t, p, target, hit)
             blocking.update(members)
         self._end_encounters(t, p, blocking)
-        if not blocking and target is goal and not self._near(t, p):
-            return goal.copy()
+        # with nothing in the way, the lead may grow beyond the pace one for one with the
+        # distance from the obstacles beyond the horizon's reach: near them a vehicle far
+        # behind y^d catches up at the reference's pace, not at full speed (with the
+        # paper's constant-velocity terminal condition, the momentum of a full-speed
+        # catch-up can carry it past the rows); a lead continuous in the position
+        room = 0.0
+        if not blocking and target is goal:
+            room = max(0.0, self._gap(t, p) - self.reach)
+            if _norm(goal - p) <= room:
+                return goal.copy()
         # the reference's pace: a little more than y^d covers in a horizon (at least
         # min_distance), so that the detour's longer way keeps up without running ahead
         step = 0.0 if future is None else _norm(future(1)[1] - goal)
@@ -155,25 +163,26 @@ class LookAhead:
         if t_clear > t:  # y^d is inside an obstacle: reach its exit when y^d does
             need = DETOUR_FACTOR * _norm(target - p) / (t_clear - t)
             pace = float(np.clip(AIM_LAG * need, MIN_PACE, pace))
+        lead = pace + room
         d = target - p
         n = _norm(d)
-        return target if n <= pace else p + d * (pace / n)
+        return target.copy() if n <= lead else p + d * (lead / n)
 
-    def _near(self, t: float, p: Array) -> bool:
-        """Whether an inflated obstacle lies within ``reach`` of ``p`` (m) at ``t`` (s):
-        then a vehicle far behind ``y^d`` catches up at the reference's pace, not at full
-        speed (with the paper's constant-velocity terminal condition, the momentum of a
-        catch-up can carry it past the rows)."""
+    def _gap(self, t: float, p: Array) -> float:
+        """The distance from ``p`` to the nearest inflated obstacle at ``t`` (s), m
+        (horizontal to a pillar within its depths grown by the horizon's reach; inf: no
+        obstacle)."""
         arr, _ = self._prepared()
         if not len(arr.radius):
-            return False
+            return np.inf
         p = np.asarray(p, dtype=float)
         d = self._offsets(arr, t, p[None])[0]
         dz = t * arr.velocity[:, 2]
         grow = self.grow + self.reach
         depth = (((p[2] >= arr.z_range[:, 0] + dz - grow) & (p[2] <= arr.z_range[:, 1] + dz + grow))
                  | ~arr.cylinder)
-        return bool(np.any(depth & (np.sqrt(_row_dots(d, d)) < arr.radius + grow)))
+        gaps = np.sqrt(_row_dots(d, d)) - arr.radius - self.grow
+        return float(np.min(gaps[depth], initial=np.inf))
 
     def _inside(self, t: float, q: Array) -> bool:
         """Whether ``q`` (m) lies inside a detour circle at time ``t`` (s)."""
