@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Annotated, Literal
+from typing import TYPE_CHECKING, Annotated, Literal, NamedTuple
 
 import numpy as np
 from pydantic import Field, NonNegativeFloat, PositiveFloat, PositiveInt, model_validator
@@ -179,6 +179,50 @@ class ObstacleStep:
     aim: Array
     stuck: bool = False
     reason: str = ""
+
+
+class ObstacleArrays(NamedTuple):
+    """The obstacles as arrays (``M`` = their number)."""
+
+    #: centres at ``t = 0`` (M, 3), m (a cylinder's z entry 0)
+    center: Array
+    #: velocities (M, 3), m/s
+    velocity: Array
+    #: radii (M,), m
+    radius: Array
+    #: True for a vertical cylinder (M,)
+    cylinder: Array
+    #: a cylinder's depth span at ``t = 0`` (M, 2), m
+    z_range: Array
+
+
+def obstacle_arrays(obstacles: Sequence[Obstacle]) -> ObstacleArrays:
+    """``obstacles`` as `ObstacleArrays` (C-contiguous float64, the flags bool)."""
+    obs = list(obstacles)
+    return ObstacleArrays(np.array([o.center for o in obs], dtype=float).reshape(-1, 3),
+                          np.array([o.velocity for o in obs], dtype=float).reshape(-1, 3),
+                          np.array([o.radius for o in obs], dtype=float).reshape(-1),
+                          np.array([o.shape == "cylinder" for o in obs], dtype=bool
+                                   ).reshape(-1),
+                          np.array([o.z_range for o in obs], dtype=float).reshape(-1, 2))
+
+
+class ArraysOf:
+    """`obstacle_arrays` of a list of obstacles, rebuilt when the list's contents change
+    (the set may be replaced at run time, in place or by another list; the obstacles
+    keyed on are held, so their identities cannot be reused)."""
+
+    def __init__(self) -> None:
+        self._held: tuple[Obstacle, ...] = ()
+        self._ids: list[int] = []
+        self._arrays: ObstacleArrays | None = None
+
+    def __call__(self, obstacles: Sequence[Obstacle]) -> ObstacleArrays:
+        ids = list(map(id, obstacles))
+        if self._arrays is None or ids != self._ids:
+            self._held, self._ids = tuple(obstacles), ids
+            self._arrays = obstacle_arrays(self._held)
+        return self._arrays
 
 
 def obstacles_from(records: Sequence[ObstacleSettings]) -> list[Obstacle]:

@@ -277,7 +277,8 @@ def test_every_number_of_the_vehicle_file_must_be_finite(tmp_path):
 
     data = tomllib.loads((DATA_DIR / "naminow_d.toml").read_text())
     leaves = _numeric_leaves(data)
-    assert len(leaves) == 32  # 6 scalars + 2 vectors in rigid_body, 10 + 10 coefficients
+    # 6 scalars + 2 vectors in rigid_body, 10 + 10 coefficients, and hull_radius
+    assert len(leaves) == 33
     path = tmp_path / "v.toml"
     for i, (key, _) in enumerate(leaves):
         write_toml(path, set_key(data, key, (math.inf, math.nan)[i % 2]))

@@ -21,7 +21,8 @@ from auvctl.scenario import (
 
 #: the scenarios the package ships, written out (the tests below run on what it finds)
 SHIPPED = ("bluerov2_spiral", "bluerov2_station", "bluerov2_thruster_fault", "case1_baseline",
-           "case1_preview", "case1_sensors", "case1_spiral", "case2_test1", "case2_test2")
+           "case1_obstacles", "case1_preview", "case1_sensors", "case1_spiral", "case2_moving",
+           "case2_test1", "case2_test2")
 
 
 def _write(tmp_path: Path, data: dict) -> Path:

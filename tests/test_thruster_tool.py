@@ -211,7 +211,8 @@ def test_every_figure_of_a_thruster_run_renders_without_the_tau_box(fault_log, t
     assert r"\tau_{max}" in both._suptitle.get_text()
     result = invoke("plot", fault_log, "-o", tmp_path / "figs")
     assert result.exit_code == 0, result.output
-    assert len(list((tmp_path / "figs").glob("*.png"))) == len(FIGURES) - 1
+    # every figure but the estimate's and the clearance's (no sensors, no obstacles)
+    assert len(list((tmp_path / "figs").glob("*.png"))) == len(FIGURES) - 2
 
 
 def test_validate_shows_the_thrusters_and_the_faults():

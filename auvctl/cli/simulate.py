@@ -42,7 +42,8 @@ EPILOG = (
 #: the shipped scenarios, named in the help (listed here, not asked of `auvctl.scenario`,
 #: which loads numpy: ``--help`` stays fast; a test checks the list is complete)
 SHIPPED = ("case1_spiral", "case1_baseline", "case1_preview", "case1_sensors", "case2_test1",
-           "case2_test2", "bluerov2_station", "bluerov2_spiral", "bluerov2_thruster_fault")
+           "case2_test2", "case1_obstacles", "case2_moving", "bluerov2_station",
+           "bluerov2_spiral", "bluerov2_thruster_fault")
 
 ScenarioArg = Annotated[
     str | None,

@@ -24,9 +24,8 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from auvctl.controller.obstacle_kernel import ArraysOf, ObstacleArrays
 from auvctl.kinematics import Array
-from auvctl.obstacles import Obstacle
+from auvctl.obstacles import ArraysOf, Obstacle, ObstacleArrays
 
 #: how much farther than the rows' inflated surface the detour circle lies, m
 DETOUR_CLEARANCE = 0.3

@@ -27,59 +27,14 @@ references that work on all obstacles at once.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
 
 from auvctl.controller.fast_kernel import ENV_VAR
 from auvctl.jit import LazyKernel, compile_kernels
-from auvctl.kinematics import Array
-from auvctl.obstacles import Obstacle
-
-
-class ObstacleArrays(NamedTuple):
-    """The obstacles as arrays (``M`` = their number)."""
-
-    #: centres at ``t = 0`` (M, 3), m (a cylinder's z entry 0)
-    center: Array
-    #: velocities (M, 3), m/s
-    velocity: Array
-    #: radii (M,), m
-    radius: Array
-    #: True for a vertical cylinder (M,)
-    cylinder: Array
-    #: a cylinder's depth span at ``t = 0`` (M, 2), m
-    z_range: Array
-
-
-def obstacle_arrays(obstacles: Sequence[Obstacle]) -> ObstacleArrays:
-    """``obstacles`` as `ObstacleArrays` (C-contiguous float64, the flags bool)."""
-    obs = list(obstacles)
-    return ObstacleArrays(np.array([o.center for o in obs], dtype=float).reshape(-1, 3),
-                          np.array([o.velocity for o in obs], dtype=float).reshape(-1, 3),
-                          np.array([o.radius for o in obs], dtype=float).reshape(-1),
-                          np.array([o.shape == "cylinder" for o in obs], dtype=bool
-                                   ).reshape(-1),
-                          np.array([o.z_range for o in obs], dtype=float).reshape(-1, 2))
-
-
-class ArraysOf:
-    """`obstacle_arrays` of a list of obstacles, rebuilt when the list's contents change
-    (the set may be replaced at run time, in place or by another list; the obstacles
-    keyed on are held, so their identities cannot be reused)."""
-
-    def __init__(self) -> None:
-        self._held: tuple[Obstacle, ...] = ()
-        self._ids: list[int] = []
-        self._arrays: ObstacleArrays | None = None
-
-    def __call__(self, obstacles: Sequence[Obstacle]) -> ObstacleArrays:
-        ids = list(map(id, obstacles))
-        if self._arrays is None or ids != self._ids:
-            self._held, self._ids = tuple(obstacles), ids
-            self._arrays = obstacle_arrays(self._held)
-        return self._arrays
+from auvctl.obstacles import ArraysOf, ObstacleArrays, obstacle_arrays  # noqa: F401
 
 
 def _geometry(c0, vel, radius, cyl, zr, t, Ts, grow, reach, X, DX0, Gx, plan, tau_scale,

@@ -28,9 +28,8 @@ import numpy as np
 
 from auvctl.controller import obstacle_kernel
 from auvctl.controller.condensed import NO_LOWER, DenseQP
-from auvctl.controller.obstacle_kernel import ObstacleArrays
 from auvctl.kinematics import Array
-from auvctl.obstacles import AvoidanceSettings, Obstacle
+from auvctl.obstacles import ArraysOf, AvoidanceSettings, Obstacle, ObstacleArrays
 
 if TYPE_CHECKING:
     from auvctl.controller.condensed import CondensedPrediction
@@ -74,7 +73,7 @@ class ObstacleRows:
         self._cached: tuple | None = None
         #: the obstacle (index) of each slot of the last geometry, -1: unused
         self.slots = np.full(self.K, -1, dtype=np.int64)
-        self._arrays_of = obstacle_kernel.ArraysOf()
+        self._arrays_of = ArraysOf()
         self._kernels: tuple[ObstacleKernels | None] | None = None  # asked for once
 
     def set_obstacles(self, obstacles: Sequence[Obstacle]) -> None:
@@ -87,7 +86,7 @@ class ObstacleRows:
         self.obstacles[:] = list(obstacles)
         self._cached = None
         # the arrays are keyed by the obstacles' ids (held, so not reused): rebuilt anew
-        self._arrays_of = obstacle_kernel.ArraysOf()
+        self._arrays_of = ArraysOf()
         self.slots[:] = -1
 
     def begin_step(self, t: float, previous_plan: Array | None) -> None:
