@@ -1,4 +1,5 @@
-"""The ``auvctl`` command line: simulate, validate, plot, sweep, montecarlo, bench and ros.
+"""The ``auvctl`` command line: simulate, validate, plot, sweep, montecarlo, bench, export
+and ros.
 
 One module per command (`auvctl.cli.simulate`, ...); what they share is in
 `auvctl.cli.common` (and `auvctl.cli.studies` for sweep and montecarlo). This module
@@ -18,7 +19,7 @@ from typing import Annotated
 import typer
 
 from auvctl import __version__
-from auvctl.cli import bench, montecarlo, plot, simulate, sweep, validate
+from auvctl.cli import bench, export, montecarlo, plot, simulate, sweep, validate
 from auvctl.cli.common import (
     EXIT_INTERRUPTED,
     err,
@@ -72,6 +73,7 @@ app.command(help=plot.HELP, epilog=plot.EPILOG)(plot.plot)
 app.command(help=sweep.HELP, epilog=sweep.EPILOG)(sweep.sweep)
 app.command(help=montecarlo.HELP, epilog=montecarlo.EPILOG)(montecarlo.montecarlo)
 app.command(help=bench.HELP, epilog=bench.EPILOG)(bench.bench)
+app.command(help=export.HELP, epilog=export.EPILOG)(export.export)
 app.add_typer(ros_app, name="ros")
 
 

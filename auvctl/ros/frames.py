@@ -35,6 +35,9 @@ from auvctl.kinematics import Array
 
 Frames = Literal["ned", "enu"]
 FRAMES: tuple[str, ...] = ("ned", "enu")
+#: frame ids (world, body) of the two conventions (REP-105 names; the "_ned"/"_frd"
+#: suffixes of REP-103)
+FRAME_IDS = {"enu": ("map", "base_link"), "ned": ("map_ned", "base_link_frd")}
 
 #: world NED -> ENU coordinates
 A_WORLD = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])

@@ -39,8 +39,8 @@ TOPICS = {
     "obstacles": "obstacles",
     "inflated_obstacles": "obstacles/inflated",
 }
-#: frame ids of the two conventions (REP-105 names; the "_ned"/"_frd" suffixes of REP-103)
-FRAME_IDS = {"enu": ("map", "base_link"), "ned": ("map_ned", "base_link_frd")}
+#: frame ids of the two conventions (`auvctl.ros.frames.FRAME_IDS`)
+FRAME_IDS = fr.FRAME_IDS
 #: the diagnostics status of one QP is named ``auvctl_controller/<qp>``
 DIAG_PREFIX = "auvctl_controller/"
 #: how long (s) a RuntimeError of the bindings waits for a shutdown under way to show

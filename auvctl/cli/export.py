@@ -1,0 +1,54 @@
+"""``auvctl export``: a log as an MCAP file of ROS 2 messages (docs/export.md)."""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.markup import escape
+
+from auvctl.cli.common import out, paragraphs, user_errors
+
+
+class WireFrames(StrEnum):
+    ned = "ned"
+    enu = "enu"
+
+
+HELP = paragraphs(
+    "Write a log as an MCAP file of ROS 2 messages, for Foxglove or ros2 bag play.",
+    "The channels are those the ROS nodes publish (odometry, reference, reachable, wrench, "
+    "tf, clock; estimate, measurement and thrust when the log has them; the predicted "
+    "path), stamped with the simulated time, in the frames of --frames; no ROS install is "
+    "needed. The scenario and the log's attributes are the file's metadata.",
+)
+EPILOG = (
+    "[bold]Examples[/]\n\n"
+    "auvctl export outputs/case2_test2.h5\n\n"
+    "auvctl export outputs/case1_spiral.h5 -o runs/spiral.mcap --frames enu"
+)
+
+
+def export(
+    log: Annotated[Path, typer.Argument(metavar="LOG", help="The log to export.",
+                                        show_default=False)],
+    output: Annotated[
+        Path | None,
+        typer.Option("--output", "-o", help="The MCAP file. Default: LOG with the suffix "
+                     ".mcap.", show_default=False),
+    ] = None,
+    frames: Annotated[
+        WireFrames,
+        typer.Option("--frames", help="Frame convention of the messages: ned (world NED, "
+                     "body FRD) or enu (REP-103: world ENU, body FLU), as the ROS nodes' "
+                     "parameter frames."),
+    ] = WireFrames.ned,
+) -> None:
+    """Write a log as an MCAP file of ROS 2 messages."""
+    with user_errors():
+        from auvctl.export import export_mcap
+
+        path = export_mcap(log, output, frames.value)
+    out.print(f"MCAP written to [bold]{escape(str(path))}[/]", soft_wrap=True)

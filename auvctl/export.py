@@ -1,0 +1,309 @@
+"""A run log as an MCAP file with ROS 2 messages (docs/export.md), without a ROS install.
+
+`export_mcap` reads a log (`auvctl.log.read_log`) and writes what the ROS nodes of
+`auvctl.ros` would have published during that run, stamped with the simulated time
+``t_k`` (ns from 0): ``/odometry`` (true state), ``/estimate`` and ``/measurement`` (when
+the log has them) as nav_msgs/Odometry, ``/reference`` (``y^d``) and ``/reachable`` (``r``)
+as geometry_msgs/PoseStamped, ``/wrench`` (``tau``) as geometry_msgs/WrenchStamped, ``/tf``
+(world -> body) as tf2_msgs/TFMessage, ``/clock`` as rosgraph_msgs/Clock, ``/thrust`` (the
+thruster commands, when the log has them) as std_msgs/Float64MultiArray and
+``/predicted_path`` as nav_msgs/Path (the positions the plan of each step predicts, as the
+controller node computes them). Frames and frame ids are those of the nodes
+(`auvctl.ros.frames`): NED/FRD or REP-103's ENU/FLU.
+
+The messages are CDR-encoded by ``mcap_ros2`` from the ROS 2 ``.msg`` definitions below
+(`MSG_DEFINITIONS`), in zstd-compressed chunks. The scenario text and the log's root
+attributes are the MCAP metadata records ``scenario`` and ``auvctl_log``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from auvctl.errors import AuvctlError, InputError
+from auvctl.files import atomic_write
+from auvctl.kinematics import Array
+from auvctl.ros import frames as fr
+from auvctl.simulator import SimulationResult
+
+#: the own fields of each message type used, every field type fully qualified (the ROS 2
+#: ``.msg`` text of the standard packages, comments and constants but the diagnostics
+#: levels left out)
+_FIELDS: dict[str, str] = {
+    "builtin_interfaces/Time": "int32 sec\nuint32 nanosec",
+    "std_msgs/Header": "builtin_interfaces/Time stamp\nstring frame_id",
+    "geometry_msgs/Point": "float64 x\nfloat64 y\nfloat64 z",
+    "geometry_msgs/Vector3": "float64 x\nfloat64 y\nfloat64 z",
+    "geometry_msgs/Quaternion": "float64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1",
+    "geometry_msgs/Pose": "geometry_msgs/Point position\ngeometry_msgs/Quaternion orientation",
+    "geometry_msgs/PoseWithCovariance": "geometry_msgs/Pose pose\nfloat64[36] covariance",
+    "geometry_msgs/Twist": "geometry_msgs/Vector3 linear\ngeometry_msgs/Vector3 angular",
+    "geometry_msgs/TwistWithCovariance": "geometry_msgs/Twist twist\nfloat64[36] covariance",
+    "geometry_msgs/PoseStamped": "std_msgs/Header header\ngeometry_msgs/Pose pose",
+    "geometry_msgs/Wrench": "geometry_msgs/Vector3 force\ngeometry_msgs/Vector3 torque",
+    "geometry_msgs/WrenchStamped": "std_msgs/Header header\ngeometry_msgs/Wrench wrench",
+    "geometry_msgs/Transform": ("geometry_msgs/Vector3 translation\n"
+                                "geometry_msgs/Quaternion rotation"),
+    "geometry_msgs/TransformStamped": ("std_msgs/Header header\nstring child_frame_id\n"
+                                       "geometry_msgs/Transform transform"),
+    "nav_msgs/Odometry": ("std_msgs/Header header\nstring child_frame_id\n"
+                          "geometry_msgs/PoseWithCovariance pose\n"
+                          "geometry_msgs/TwistWithCovariance twist"),
+    "nav_msgs/Path": "std_msgs/Header header\ngeometry_msgs/PoseStamped[] poses",
+    "tf2_msgs/TFMessage": "geometry_msgs/TransformStamped[] transforms",
+    "rosgraph_msgs/Clock": "builtin_interfaces/Time clock",
+    "std_msgs/MultiArrayDimension": "string label\nuint32 size\nuint32 stride",
+    "std_msgs/MultiArrayLayout": "std_msgs/MultiArrayDimension[] dim\nuint32 data_offset",
+    "std_msgs/Float64MultiArray": "std_msgs/MultiArrayLayout layout\nfloat64[] data",
+}
+_SEPARATOR = "=" * 80
+
+
+def _dependencies(datatype: str, seen: list[str]) -> list[str]:
+    """The message types ``datatype`` uses, depth first, each once."""
+    for line in _FIELDS[datatype].splitlines():
+        ftype = line.split()[0].split("[")[0]
+        if ftype in _FIELDS and ftype not in seen:
+            seen.append(ftype)
+            _dependencies(ftype, seen)
+    return seen
+
+
+def msg_definition(datatype: str) -> str:
+    """The full ``.msg`` text of ``datatype`` (``pkg/Type``) as a ROS 2 bag stores it: its
+    fields, then each type it uses after a line of ``=`` and ``MSG: pkg/Type``."""
+    parts = [_FIELDS[datatype]]
+    for dep in _dependencies(datatype, []):
+        parts.append(f"{_SEPARATOR}\nMSG: {dep}\n{_FIELDS[dep]}")
+    return "\n".join(parts) + "\n"
+
+
+#: ``pkg/Type`` -> full definition, for every type of `_FIELDS`
+MSG_DEFINITIONS: dict[str, str] = {t: msg_definition(t) for t in _FIELDS}
+
+#: the message types of the channels (the others are parts of them)
+CHANNEL_TYPES = ("rosgraph_msgs/Clock", "nav_msgs/Odometry", "tf2_msgs/TFMessage",
+                 "geometry_msgs/PoseStamped", "geometry_msgs/WrenchStamped",
+                 "std_msgs/Float64MultiArray", "nav_msgs/Path")
+
+#: frame ids of the two conventions, as the nodes name them
+FRAME_IDS = fr.FRAME_IDS
+
+
+def ns_of_time(t: float) -> int:
+    """Nanoseconds of ``t`` s, as the nodes stamp step ``k``: ``round(k Ts 1e9)``."""
+    return round(t * 1e9)
+
+
+def _time(ns: int) -> dict[str, int]:
+    return {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000}
+
+
+def _xyz(v: Array) -> dict[str, float]:
+    return {"x": float(v[0]), "y": float(v[1]), "z": float(v[2])}
+
+
+def _quat(q: Array) -> dict[str, float]:
+    return {"x": float(q[0]), "y": float(q[1]), "z": float(q[2]), "w": float(q[3])}
+
+
+def _pose(eta: Array, frames: fr.Frames) -> dict[str, Any]:
+    p, q = fr.pose_to_wire(eta, frames)
+    return {"position": _xyz(p), "orientation": _quat(q)}
+
+
+def _header(ns: int, frame_id: str) -> dict[str, Any]:
+    return {"stamp": _time(ns), "frame_id": frame_id}
+
+
+def odometry(eta: Array, nu: Array, ns: int, frames: fr.Frames) -> dict[str, Any]:
+    """nav_msgs/Odometry of ``eta`` (m, rad; world frame) and ``nu`` (m/s, rad/s; body)."""
+    world, body = FRAME_IDS[frames]
+    lin, ang = fr.twist_to_wire(nu, frames)
+    zero = [0.0] * 36
+    return {"header": _header(ns, world), "child_frame_id": body,
+            "pose": {"pose": _pose(eta, frames), "covariance": zero},
+            "twist": {"twist": {"linear": _xyz(lin), "angular": _xyz(ang)},
+                      "covariance": zero}}
+
+
+def pose_stamped(eta: Array, ns: int, frames: fr.Frames) -> dict[str, Any]:
+    """geometry_msgs/PoseStamped of ``eta`` in the world frame."""
+    return {"header": _header(ns, FRAME_IDS[frames][0]), "pose": _pose(eta, frames)}
+
+
+def wrench_stamped(tau: Array, ns: int, frames: fr.Frames) -> dict[str, Any]:
+    """geometry_msgs/WrenchStamped of ``tau`` (N, N m) in the body frame."""
+    f, t = fr.wrench_to_wire(tau, frames)
+    return {"header": _header(ns, FRAME_IDS[frames][1]),
+            "wrench": {"force": _xyz(f), "torque": _xyz(t)}}
+
+
+def transform(eta: Array, ns: int, frames: fr.Frames) -> dict[str, Any]:
+    """tf2_msgs/TFMessage of the one transform world -> body at ``eta``."""
+    world, body = FRAME_IDS[frames]
+    p, q = fr.pose_to_wire(eta, frames)
+    return {"transforms": [{"header": _header(ns, world), "child_frame_id": body,
+                            "transform": {"translation": _xyz(p), "rotation": _quat(q)}}]}
+
+
+def thrust(F: Array) -> dict[str, Any]:
+    """std_msgs/Float64MultiArray of the thruster forces (N), one dimension ``thruster``,
+    as the controller node publishes them."""
+    n = len(F)
+    return {"layout": {"dim": [{"label": "thruster", "size": n, "stride": n}],
+                       "data_offset": 0},
+            "data": [float(v) for v in F]}
+
+
+def _controller_state(res: SimulationResult) -> Array:
+    """The state the controller got each step (n, 12): the estimate, else the
+    measurement, else the true state."""
+    for eta, nu in ((res.estimated_eta, res.estimated_nu),
+                    (res.measured_eta, res.measured_nu), (res.eta, res.nu)):
+        if eta is not None and nu is not None:
+            return np.hstack((eta, nu))
+    raise AssertionError("unreachable: the true state is always there")
+
+
+def predicted_positions(res: SimulationResult) -> Iterator[tuple[int, Array]]:
+    """``(k, y(k+j|k))`` (N, 6) for each step whose plan is finite, as the controller
+    node computes its predicted path (`auvctl.controller.lpv.predicted_outputs` at the
+    state it got, ``x(k-1)`` being ``x(k)`` at the first step). Nothing when the
+    scenario's vehicle file cannot be loaded."""
+    from auvctl.controller.lpv import lpv_model, predicted_outputs
+    from auvctl.scenario import scenario_from_text
+    from auvctl.vehicle import load_vehicle
+
+    try:
+        s = scenario_from_text(res.metadata["scenario"], "stored scenario").scenario
+        vehicle = load_vehicle(s.vehicle)
+    except InputError:
+        return
+    x = _controller_state(res)
+    for k in range(len(res.time)):
+        dnu = res.dnu[k]
+        if not np.all(np.isfinite(dnu)):
+            continue
+        x_prev = x[k - 1] if k > 0 else x[k]
+        yield k, predicted_outputs(lpv_model(vehicle, x[k], s.simulation.Ts), x[k], x_prev,
+                                   dnu)
+
+
+def _text(v: Any) -> str:
+    if isinstance(v, bytes):
+        return v.decode("utf-8")
+    if isinstance(v, np.ndarray):
+        return " ".join(_text(e) for e in v.ravel())
+    return str(v)
+
+
+def root_attributes(path: str | Path) -> dict[str, str]:
+    """The log's root attributes as text (the MCAP metadata ``auvctl_log``)."""
+    with h5py.File(path, "r") as f:
+        return {k: _text(v) for k, v in f.attrs.items()}
+
+
+def step_messages(res: SimulationResult, k: int,
+                  frames: fr.Frames) -> Iterator[tuple[str, str, dict[str, Any]]]:
+    """``(topic, pkg/Type, message)`` of every message of row ``k`` but the path."""
+    ns = ns_of_time(float(res.time[k]))
+    yield "/clock", "rosgraph_msgs/Clock", {"clock": _time(ns)}
+    yield "/odometry", "nav_msgs/Odometry", odometry(res.eta[k], res.nu[k], ns, frames)
+    yield "/tf", "tf2_msgs/TFMessage", transform(res.eta[k], ns, frames)
+    for topic, eta, nu in (("/estimate", res.estimated_eta, res.estimated_nu),
+                           ("/measurement", res.measured_eta, res.measured_nu)):
+        if eta is not None and nu is not None:
+            yield topic, "nav_msgs/Odometry", odometry(eta[k], nu[k], ns, frames)
+    yield "/reference", "geometry_msgs/PoseStamped", pose_stamped(res.desired[k], ns, frames)
+    yield ("/reachable", "geometry_msgs/PoseStamped",
+           pose_stamped(res.reachable[k], ns, frames))
+    yield "/wrench", "geometry_msgs/WrenchStamped", wrench_stamped(res.tau[k], ns, frames)
+    if res.thrust is not None:
+        yield "/thrust", "std_msgs/Float64MultiArray", thrust(res.thrust[k])
+
+
+def _path_messages(res: SimulationResult,
+                   frames: fr.Frames) -> Iterator[tuple[int, dict[str, Any]]]:
+    """``(k, nav_msgs/Path)`` of each step with a finite plan (`predicted_positions`)."""
+    world = FRAME_IDS[frames][0]
+    for k, ys in predicted_positions(res):
+        ns = ns_of_time(float(res.time[k]))
+        yield k, {"header": _header(ns, world),
+                  "poses": [pose_stamped(y, ns, frames) for y in ys]}
+
+
+def _write_mcap(out: Path, res: SimulationResult, attrs: dict[str, str],
+                frames: fr.Frames, path: bool) -> None:
+    from mcap.writer import CompressionType
+    from mcap_ros2.writer import Writer
+
+    with open(out, "wb") as fh:
+        w = Writer(fh, compression=CompressionType.ZSTD)
+        schemas = {t: w.register_msgdef(t, MSG_DEFINITIONS[t]) for t in CHANNEL_TYPES}
+        w.add_metadata("scenario", {"text": res.metadata["scenario"]})
+        w.add_metadata("auvctl_log", attrs)
+        for k in range(len(res.time)):
+            ns = ns_of_time(float(res.time[k]))
+            for topic, datatype, msg in step_messages(res, k, frames):
+                w.write_message(topic, schemas[datatype], msg, log_time=ns,
+                                publish_time=ns, sequence=k)
+        for k, msg in _path_messages(res, frames) if path else ():
+            ns = ns_of_time(float(res.time[k]))
+            w.write_message("/predicted_path", schemas["nav_msgs/Path"], msg, log_time=ns,
+                            publish_time=ns, sequence=k)
+        w.finish()
+
+
+def export_mcap(log: str | Path, output: str | Path | None = None,
+                frames: fr.Frames = "ned", *, predicted_path: bool = True) -> Path:
+    """Write the log ``log`` as an MCAP file of ROS 2 messages.
+
+    Parameters
+    ----------
+    log : str or Path
+        An auvctl log (`auvctl.log.write_log`).
+    output : str or Path, optional
+        The MCAP file; default: ``log`` with the suffix ``.mcap``. Written to a temporary
+        file beside it and renamed once complete.
+    frames : {"ned", "enu"}
+        The frame convention of the messages, as the nodes' ROS parameter ``frames``.
+    predicted_path : bool
+        Add ``/predicted_path`` (it re-evaluates the model at every step).
+
+    Returns
+    -------
+    Path
+        The file written.
+
+    Raises
+    ------
+    InputError
+        ``log`` is missing, not an auvctl log, truncated or damaged.
+    AuvctlError
+        ``output`` cannot be written.
+    """
+    from auvctl.log import read_log
+
+    if frames not in fr.FRAMES:
+        raise ValueError(f"frames must be one of {fr.FRAMES}, not {frames!r}")
+    log = Path(log)
+    res = read_log(log)
+    attrs = root_attributes(log)
+    out = Path(output) if output is not None else log.with_suffix(".mcap")
+    if out.resolve() == log.resolve():
+        raise AuvctlError(f"{out}: the output would overwrite the log it is made from")
+    try:
+        with atomic_write(out) as tmp:
+            _write_mcap(tmp, res, attrs, frames, predicted_path)
+    except OSError as exc:
+        raise AuvctlError(f"{out}: cannot write the MCAP file: {exc.strerror or exc}") from None
+    return out
+
+
+__all__ = ["FRAME_IDS", "MSG_DEFINITIONS", "export_mcap"]
