@@ -1,0 +1,234 @@
+"""``auvctl export``: a log as an MCAP file of ROS 2 messages, read back with the mcap
+reader and decoded from the file's own schemas."""
+
+from __future__ import annotations
+
+import shutil
+from collections import defaultdict
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from cli_helpers import invoke, no_traceback
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+
+from auvctl.log import read_log
+from auvctl.ros import frames as fr
+
+SHORT = ["--set", "simulation.duration=5"]  # 50 steps
+STEP_TOPICS = ("/clock", "/odometry", "/tf", "/reference", "/reachable", "/wrench")
+
+
+@pytest.fixture(scope="module")
+def log(tmp_path_factory) -> Path:
+    """A short run of Case 2, Test 1, with made-up measurement and estimate series (the
+    true state, offset) so that those channels are there without a run with sensors."""
+    path = tmp_path_factory.mktemp("export") / "run.h5"
+    result = invoke("simulate", "case2_test1", *SHORT, "-q", "-o", path)
+    assert result.exit_code == 0, result.output
+    with h5py.File(path, "a") as f:
+        for group, offset in (("measurement", 0.01), ("estimate", -0.02)):
+            for name in ("eta", "nu"):
+                f[f"{group}/{name}"] = f[f"state/{name}"][()] + offset
+    return path
+
+
+def _read(path: Path) -> tuple[dict[str, list], dict[str, list[int]], dict[str, dict]]:
+    """Decoded messages and log times (ns) per topic, and the metadata records."""
+    msgs: dict[str, list] = defaultdict(list)
+    times: dict[str, list[int]] = defaultdict(list)
+    with open(path, "rb") as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        for _schema, channel, message, decoded in reader.iter_decoded_messages():
+            msgs[channel.topic].append(decoded)
+            times[channel.topic].append(message.log_time)
+        meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        summary = reader.get_summary()
+    assert summary is not None and summary.chunk_indexes
+    assert {c.compression for c in summary.chunk_indexes} == {"zstd"}
+    return msgs, times, meta
+
+
+@pytest.fixture(scope="module")
+def exported(log, tmp_path_factory) -> dict[str, tuple]:
+    out = {}
+    for frames in fr.FRAMES:
+        path = tmp_path_factory.mktemp("mcap") / f"run_{frames}.mcap"
+        result = invoke("export", log, "-o", path, "--frames", frames)
+        assert result.exit_code == 0, result.output
+        out[frames] = _read(path)
+    return out
+
+
+def _xyz(v) -> np.ndarray:
+    return np.array([v.x, v.y, v.z])
+
+
+def _quat(q) -> np.ndarray:
+    return np.array([q.x, q.y, q.z, q.w])
+
+
+def _etas(poses, frames: str) -> np.ndarray:
+    """``eta`` of each pose, heading unwrapped along the series."""
+    out, psi = [], None
+    for p in poses:
+        eta = fr.pose_from_wire(_xyz(p.position), _quat(p.orientation), frames, psi)
+        psi = float(eta[5])
+        out.append(eta)
+    return np.array(out)
+
+
+def test_every_step_is_on_every_channel_at_its_time(log, exported):
+    res = read_log(log)
+    msgs, times, _ = exported["ned"]
+    n = len(res.time)
+    for topic in (*STEP_TOPICS, "/measurement", "/estimate"):
+        assert len(msgs[topic]) == n, topic
+        assert times[topic] == [round(t * 1e9) for t in res.time], topic
+    assert "/thrust" not in msgs  # the Naminow-D is driven by tau
+    clock = [m.clock.sec * 10**9 + m.clock.nanosec for m in msgs["/clock"]]
+    assert clock == times["/clock"]
+    # a plan predicts N positions each step
+    assert len(msgs["/predicted_path"]) == n
+    assert {len(m.poses) for m in msgs["/predicted_path"]} == {res.dnu.shape[1]}
+
+
+def test_ned_poses_twists_and_wrenches_are_the_log(log, exported):
+    res = read_log(log)
+    msgs, _, _ = exported["ned"]
+    odo = msgs["/odometry"]
+    assert {(m.header.frame_id, m.child_frame_id) for m in odo} == {("map_ned", "base_link_frd")}
+    np.testing.assert_allclose(_etas([m.pose.pose for m in odo], "ned"), res.eta, rtol=0,
+                               atol=1e-9)
+    nu = [np.concatenate((_xyz(m.twist.twist.linear), _xyz(m.twist.twist.angular)))
+          for m in odo]
+    np.testing.assert_array_equal(nu, res.nu)  # NED: the body vectors as they are
+    for topic, series in (("/reference", res.desired), ("/reachable", res.reachable)):
+        np.testing.assert_allclose(_etas([m.pose for m in msgs[topic]], "ned"), series,
+                                   rtol=0, atol=1e-9)
+    for topic, (eta, nu) in (("/measurement", (res.measured_eta, res.measured_nu)),
+                             ("/estimate", (res.estimated_eta, res.estimated_nu))):
+        np.testing.assert_allclose(_etas([m.pose.pose for m in msgs[topic]], "ned"), eta,
+                                   rtol=0, atol=1e-9)
+        np.testing.assert_array_equal([_xyz(m.twist.twist.linear) for m in msgs[topic]],
+                                      nu[:, :3])
+    tau = [np.concatenate((_xyz(m.wrench.force), _xyz(m.wrench.torque)))
+           for m in msgs["/wrench"]]
+    np.testing.assert_array_equal(tau, res.tau)
+    assert {m.header.frame_id for m in msgs["/wrench"]} == {"base_link_frd"}
+    quats = [_quat(m.pose.pose.orientation) for m in odo]
+    np.testing.assert_allclose(np.linalg.norm(quats, axis=1), 1.0, atol=1e-12)
+
+
+def test_tf_is_the_odometry_pose(exported):
+    msgs, _, _ = exported["ned"]
+    for tf, odo in zip(msgs["/tf"], msgs["/odometry"], strict=True):
+        (t,) = tf.transforms
+        assert (t.header.frame_id, t.child_frame_id) == ("map_ned", "base_link_frd")
+        assert ((t.header.stamp.sec, t.header.stamp.nanosec)
+                == (odo.header.stamp.sec, odo.header.stamp.nanosec))
+        np.testing.assert_array_equal(_xyz(t.transform.translation),
+                                      _xyz(odo.pose.pose.position))
+        np.testing.assert_array_equal(_quat(t.transform.rotation),
+                                      _quat(odo.pose.pose.orientation))
+
+
+def test_enu_is_the_nodes_mapping(log, exported):
+    res = read_log(log)
+    msgs, _, _ = exported["enu"]
+    odo = msgs["/odometry"]
+    assert {(m.header.frame_id, m.child_frame_id) for m in odo} == {("map", "base_link")}
+    pos = np.array([_xyz(m.pose.pose.position) for m in odo])
+    # REP-103 by hand: east, north, up
+    np.testing.assert_array_equal(pos, res.eta[:, [1, 0, 2]] * [1, 1, -1])
+    for m, eta, nu in zip(odo, res.eta, res.nu, strict=True):
+        np.testing.assert_array_equal(_quat(m.pose.pose.orientation),
+                                      fr.orientation_to_wire(eta[3:], "enu"))
+        np.testing.assert_array_equal(_xyz(m.twist.twist.linear), nu[:3] * [1, -1, -1])
+        np.testing.assert_array_equal(_xyz(m.twist.twist.angular), nu[3:] * [1, -1, -1])
+    wrench = np.array([_xyz(m.wrench.torque) for m in msgs["/wrench"]])
+    np.testing.assert_array_equal(wrench, res.tau[:, 3:] * [1, -1, -1])
+    np.testing.assert_allclose(_etas([m.pose.pose for m in odo], "enu"), res.eta, rtol=0,
+                               atol=1e-9)
+
+
+def test_metadata_holds_the_scenario_and_the_log_attributes(log, exported):
+    _, _, meta = exported["ned"]
+    with h5py.File(log, "r") as f:
+        scenario = f.attrs["scenario"]
+        scenario = scenario.decode() if isinstance(scenario, bytes) else str(scenario)
+    assert meta["scenario"]["text"] == scenario
+    assert 'name = "case2_test1"' in scenario
+    assert meta["auvctl_log"]["format"] == "auvctl-log"
+    assert meta["auvctl_log"]["scenario"] == scenario
+
+
+def test_default_output_is_beside_the_log(log, tmp_path):
+    copy = tmp_path / "a.h5"
+    shutil.copy(log, copy)
+    result = invoke("export", copy)
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "a.mcap").is_file()
+
+
+def _truncated(log: Path, folder: Path) -> Path:
+    p = folder / "cut.h5"
+    p.write_bytes(log.read_bytes()[:4000])
+    return p
+
+
+def _not_hdf5(log: Path, folder: Path) -> Path:
+    p = folder / "text.h5"
+    p.write_text("not a log\n")
+    return p
+
+
+def _other_hdf5(log: Path, folder: Path) -> Path:
+    p = folder / "other.h5"
+    with h5py.File(p, "w") as f:
+        f["x"] = [1.0]
+    return p
+
+
+@pytest.mark.parametrize("make", [_truncated, _not_hdf5, _other_hdf5])
+def test_a_bad_log_is_one_message_and_no_file(log, tmp_path, make):
+    bad = make(log, tmp_path)
+    before = set(tmp_path.iterdir())
+    result = invoke("export", bad, "-o", tmp_path / "out.mcap")
+    no_traceback(result)
+    assert result.exit_code == 2
+    assert str(bad) in result.output
+    assert set(tmp_path.iterdir()) == before
+
+
+def test_an_unwritable_output_is_one_message_and_no_file(log, tmp_path):
+    target = tmp_path / "missing" / "out.mcap"
+    result = invoke("export", log, "-o", target)
+    no_traceback(result)
+    assert result.exit_code == 2
+    assert str(target) in result.output
+    assert not target.parent.exists()
+    # a folder in the output's place: the rename fails, the temporary file is removed
+    folder = tmp_path / "dir.mcap"
+    folder.mkdir()
+    result = invoke("export", log, "-o", folder)
+    assert result.exit_code == 2 and str(folder) in result.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["dir.mcap"]
+
+
+def test_thruster_commands_are_on_thrust(tmp_path):
+    log = tmp_path / "rov.h5"
+    result = invoke("simulate", "bluerov2_station", "--set", "simulation.duration=2", "-q",
+                    "-o", log)
+    assert result.exit_code == 0, result.output
+    result = invoke("export", log, "-o", tmp_path / "rov.mcap")
+    assert result.exit_code == 0, result.output
+    msgs, _, _ = _read(tmp_path / "rov.mcap")
+    res = read_log(log)
+    assert res.thrust is not None
+    np.testing.assert_array_equal([m.data for m in msgs["/thrust"]], res.thrust)
+    m = res.thrust.shape[1]
+    assert {(d.label, d.size, d.stride) for msg in msgs["/thrust"] for d in msg.layout.dim} \
+        == {("thruster", m, m)}
