@@ -232,3 +232,10 @@ def test_thruster_commands_are_on_thrust(tmp_path):
     m = res.thrust.shape[1]
     assert {(d.label, d.size, d.stride) for msg in msgs["/thrust"] for d in msg.layout.dim} \
         == {("thruster", m, m)}
+
+
+def test_help_has_examples():
+    result = invoke("export", "--help")
+    assert result.exit_code == 0
+    assert "Examples" in result.stdout and "auvctl export " in result.stdout
+    assert "export" in invoke("--help").stdout
