@@ -6,7 +6,8 @@
 the log has them) as nav_msgs/Odometry, ``/reference`` (``y^d``) and ``/reachable`` (``r``)
 as geometry_msgs/PoseStamped, ``/wrench`` (``tau``) as geometry_msgs/WrenchStamped, ``/tf``
 (world -> body) as tf2_msgs/TFMessage, ``/clock`` as rosgraph_msgs/Clock, ``/thrust`` (the
-thruster commands, when the log has them) as std_msgs/Float64MultiArray and
+thruster commands, when the log has them) as std_msgs/Float64MultiArray, ``/obstacles``
+(the run's obstacles at ``t_k``, when it has some) as visualization_msgs/MarkerArray and
 ``/predicted_path`` as nav_msgs/Path (the positions the plan of each step predicts, as the
 controller node computes them). Frames and frame ids are those of the nodes
 (`auvctl.ros.frames`): NED/FRD or REP-103's ENU/FLU.
@@ -28,7 +29,9 @@ import numpy as np
 from auvctl.errors import AuvctlError, InputError
 from auvctl.files import atomic_write
 from auvctl.kinematics import Array
+from auvctl.obstacles import Obstacle, ObstacleSettings, obstacles_from
 from auvctl.ros import frames as fr
+from auvctl.ros.solids import solid_of_obstacle
 from auvctl.simulator import SimulationResult
 
 #: the own fields of each message type used, every field type fully qualified (the ROS 2
@@ -60,6 +63,24 @@ _FIELDS: dict[str, str] = {
     "std_msgs/MultiArrayDimension": "string label\nuint32 size\nuint32 stride",
     "std_msgs/MultiArrayLayout": "std_msgs/MultiArrayDimension[] dim\nuint32 data_offset",
     "std_msgs/Float64MultiArray": "std_msgs/MultiArrayLayout layout\nfloat64[] data",
+    "std_msgs/ColorRGBA": "float32 r\nfloat32 g\nfloat32 b\nfloat32 a",
+    "builtin_interfaces/Duration": "int32 sec\nuint32 nanosec",
+    "sensor_msgs/CompressedImage": "std_msgs/Header header\nstring format\nuint8[] data",
+    "visualization_msgs/UVCoordinate": "float32 u\nfloat32 v",
+    "visualization_msgs/MeshFile": "string filename\nuint8[] data",
+    # the definition of Iron and later (the texture and mesh fields), as the message
+    # packages of the [ros] extra have it
+    "visualization_msgs/Marker": (
+        "int32 SPHERE=2\nint32 CYLINDER=3\nint32 ADD=0\nint32 DELETEALL=3\n"
+        "std_msgs/Header header\nstring ns\nint32 id\nint32 type\nint32 action\n"
+        "geometry_msgs/Pose pose\ngeometry_msgs/Vector3 scale\nstd_msgs/ColorRGBA color\n"
+        "builtin_interfaces/Duration lifetime\nbool frame_locked\n"
+        "geometry_msgs/Point[] points\nstd_msgs/ColorRGBA[] colors\n"
+        "string texture_resource\nsensor_msgs/CompressedImage texture\n"
+        "visualization_msgs/UVCoordinate[] uv_coordinates\nstring text\n"
+        "string mesh_resource\nvisualization_msgs/MeshFile mesh_file\n"
+        "bool mesh_use_embedded_materials"),
+    "visualization_msgs/MarkerArray": "visualization_msgs/Marker[] markers",
 }
 _SEPARATOR = "=" * 80
 
@@ -89,7 +110,8 @@ MSG_DEFINITIONS: dict[str, str] = {t: msg_definition(t) for t in _FIELDS}
 #: the message types of the channels (the others are parts of them)
 CHANNEL_TYPES = ("rosgraph_msgs/Clock", "nav_msgs/Odometry", "tf2_msgs/TFMessage",
                  "geometry_msgs/PoseStamped", "geometry_msgs/WrenchStamped",
-                 "std_msgs/Float64MultiArray", "nav_msgs/Path")
+                 "std_msgs/Float64MultiArray", "nav_msgs/Path",
+                 "visualization_msgs/MarkerArray")
 
 #: frame ids of the two conventions, as the nodes name them
 FRAME_IDS = fr.FRAME_IDS
@@ -161,6 +183,45 @@ def thrust(F: Array) -> dict[str, Any]:
             "data": [float(v) for v in F]}
 
 
+#: Marker's ``type`` of each obstacle shape, and its ``action`` ADD
+MARKER_TYPES = {"sphere": 2, "cylinder": 3}
+MARKER_ADD = 0
+#: the obstacles' colour, as `auvctl.ros.markers.marker_of_obstacle`'s default (grey)
+OBSTACLE_COLOR = {"r": 0.5, "g": 0.5, "b": 0.5, "a": 1.0}
+
+
+def log_obstacles(res: SimulationResult) -> list[Obstacle]:
+    """The run's obstacles (the log's ``/obstacles`` table), on the run's clock; none
+    without."""
+    table = res.metadata.get("obstacles")
+    if not table:
+        return []
+    return obstacles_from([ObstacleSettings(**o) for o in table["obstacles"]])
+
+
+def obstacle_markers(obstacles: list[Obstacle], t: float, ns: int,
+                     frames: fr.Frames) -> dict[str, Any]:
+    """visualization_msgs/MarkerArray of the obstacles at ``t`` s, one ADD marker each
+    named ``("scenario", i)`` as the controller node names a scenario's obstacles, in the
+    world frame (`auvctl.ros.solids.solid_of_obstacle`)."""
+    header = _header(ns, FRAME_IDS[frames][0])
+    out = []
+    for i, o in enumerate(obstacles):
+        p, scale = solid_of_obstacle(o, t, frames)
+        out.append({
+            "header": header, "ns": "scenario", "id": i, "type": MARKER_TYPES[o.shape],
+            "action": MARKER_ADD,
+            "pose": {"position": _xyz(p), "orientation": _quat([0.0, 0.0, 0.0, 1.0])},
+            "scale": _xyz(scale), "color": OBSTACLE_COLOR,
+            "lifetime": {"sec": 0, "nanosec": 0}, "frame_locked": False, "points": [],
+            "colors": [], "texture_resource": "",
+            "texture": {"header": _header(0, ""), "format": "", "data": b""},
+            "uv_coordinates": [], "text": "", "mesh_resource": "",
+            "mesh_file": {"filename": "", "data": b""}, "mesh_use_embedded_materials": False,
+        })
+    return {"markers": out}
+
+
 def _controller_state(res: SimulationResult) -> Array:
     """The state the controller got each step (n, 12): the estimate, else the
     measurement, else the true state."""
@@ -209,10 +270,15 @@ def root_attributes(path: str | Path) -> dict[str, str]:
         return {k: _text(v) for k, v in f.attrs.items()}
 
 
-def step_messages(res: SimulationResult, k: int,
-                  frames: fr.Frames) -> Iterator[tuple[str, str, dict[str, Any]]]:
-    """``(topic, pkg/Type, message)`` of every message of row ``k`` but the path."""
+def step_messages(res: SimulationResult, k: int, frames: fr.Frames,
+                  obstacles: list[Obstacle] | None = None,
+                  ) -> Iterator[tuple[str, str, dict[str, Any]]]:
+    """``(topic, pkg/Type, message)`` of every message of row ``k`` but the path; the
+    obstacles' markers at ``t_k`` when ``obstacles`` is not empty."""
     ns = ns_of_time(float(res.time[k]))
+    if obstacles:
+        yield ("/obstacles", "visualization_msgs/MarkerArray",
+               obstacle_markers(obstacles, float(res.time[k]), ns, frames))
     yield "/clock", "rosgraph_msgs/Clock", {"clock": _time(ns)}
     yield "/odometry", "nav_msgs/Odometry", odometry(res.eta[k], res.nu[k], ns, frames)
     yield "/tf", "tf2_msgs/TFMessage", transform(res.eta[k], ns, frames)
@@ -248,9 +314,10 @@ def _write_mcap(out: Path, res: SimulationResult, attrs: dict[str, str],
         schemas = {t: w.register_msgdef(t, MSG_DEFINITIONS[t]) for t in CHANNEL_TYPES}
         w.add_metadata("scenario", {"text": res.metadata["scenario"]})
         w.add_metadata("auvctl_log", attrs)
+        obstacles = log_obstacles(res)
         for k in range(len(res.time)):
             ns = ns_of_time(float(res.time[k]))
-            for topic, datatype, msg in step_messages(res, k, frames):
+            for topic, datatype, msg in step_messages(res, k, frames, obstacles):
                 w.write_message(topic, schemas[datatype], msg, log_time=ns,
                                 publish_time=ns, sequence=k)
         for k, msg in _path_messages(res, frames) if path else ():

@@ -239,3 +239,28 @@ def test_help_has_examples():
     assert result.exit_code == 0
     assert "Examples" in result.stdout and "auvctl export " in result.stdout
     assert "export" in invoke("--help").stdout
+
+
+def test_obstacles_are_markers_where_they_are_at_each_step(tmp_path):
+    log = tmp_path / "moving.h5"
+    result = invoke("simulate", "case2_moving", "--set", "simulation.duration=2", "-q",
+                    "-o", log)
+    assert result.exit_code == 0, result.output
+    result = invoke("export", log, "-o", tmp_path / "moving.mcap", "--frames", "enu")
+    assert result.exit_code == 0, result.output
+    msgs, _, _ = _read(tmp_path / "moving.mcap")
+    res = read_log(log)
+    table = res.metadata["obstacles"]["obstacles"]
+    assert len(msgs["/obstacles"]) == len(res.time)
+    for t, m in zip(res.time, msgs["/obstacles"], strict=True):
+        assert [(mk.ns, mk.id) for mk in m.markers] == [("scenario", i)
+                                                        for i in range(len(table))]
+        for mk, o in zip(m.markers, table, strict=True):
+            assert mk.header.frame_id == "map"
+            assert mk.type == {"sphere": 2, "cylinder": 3}[o["shape"]]
+            np.testing.assert_allclose(_xyz(mk.scale)[:2], 2 * o["radius"], rtol=1e-15)
+            c = np.array(o["center"], dtype=float)
+            v = np.array(o["velocity"], dtype=float)
+            ned = c[:2] + t * v[:2]  # north, east of the centre (or axis)
+            np.testing.assert_allclose(_xyz(mk.pose.position)[:2], ned[::-1], rtol=0,
+                                       atol=1e-12)  # ENU: east, north

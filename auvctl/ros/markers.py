@@ -26,6 +26,7 @@ from visualization_msgs.msg import Marker
 from auvctl.kinematics import Array
 from auvctl.obstacles import Obstacle
 from auvctl.ros import frames as fr
+from auvctl.ros.solids import solid_of_obstacle
 
 #: the marker types that are obstacles, and the names of the others (for the rejections)
 SHAPES = {Marker.SPHERE: "sphere", Marker.CYLINDER: "cylinder"}
@@ -166,16 +167,8 @@ def marker_of_obstacle(o: Obstacle, t: float, frames: str, header: Header, key: 
     0). The inverse of `sighting_of_marker` for ``grow = 0``."""
     m = Marker(header=header, ns=key[0], id=int(key[1]), type=next(
         k for k, v in SHAPES.items() if v == o.shape), action=Marker.ADD)
-    c = o.center_at(t)
-    d = 2.0 * (o.radius + grow)
-    m.scale.x = m.scale.y = m.scale.z = d
-    if o.shape == "cylinder":
-        z = o.z_range + t * o.velocity[2]
-        if np.all(np.isfinite(z)):
-            c[2], m.scale.z = 0.5 * (z[0] + z[1]), float(z[1] - z[0]) + 2.0 * grow
-        else:
-            c[2], m.scale.z = 0.0, unbounded_height
-    p = fr.position_to_wire(c, frames)
+    p, scale = solid_of_obstacle(o, t, frames, grow, unbounded_height)
+    m.scale.x, m.scale.y, m.scale.z = (float(v) for v in scale)
     m.pose.position.x, m.pose.position.y, m.pose.position.z = (float(v) for v in p)
     m.color = ColorRGBA(r=color[0], g=color[1], b=color[2], a=color[3])
     return m
