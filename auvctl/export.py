@@ -1,4 +1,4 @@
-"""A run log as an MCAP file with ROS 2 messages (docs/export.md), without a ROS install.
+"""A run log as an MCAP file with ROS 2 messages (docs/ros.md#export), without a ROS install.
 
 `export_mcap` reads a log (`auvctl.log.read_log`) and writes what the ROS nodes of
 `auvctl.ros` would have published during that run, stamped with the simulated time
@@ -35,8 +35,8 @@ from auvctl.ros.solids import solid_of_obstacle
 from auvctl.simulator import SimulationResult
 
 #: the own fields of each message type used, every field type fully qualified (the ROS 2
-#: ``.msg`` text of the standard packages, comments and constants but the diagnostics
-#: levels left out)
+#: ``.msg`` text of the standard packages, without the comments and with only the Marker
+#: constants used)
 _FIELDS: dict[str, str] = {
     "builtin_interfaces/Time": "int32 sec\nuint32 nanosec",
     "std_msgs/Header": "builtin_interfaces/Time stamp\nstring frame_id",

@@ -1,4 +1,4 @@
-"""``auvctl export``: a log as an MCAP file of ROS 2 messages (docs/export.md)."""
+"""``auvctl export``: a log as an MCAP file of ROS 2 messages (docs/ros.md#export)."""
 
 from __future__ import annotations
 
