@@ -180,6 +180,23 @@ class ObstacleStep:
     stuck: bool = False
     reason: str = ""
 
+    @property
+    def pressing(self) -> list[int]:
+        """The obstacles (indices) whose rows hold in the plan (`pressing_obstacles`)."""
+        return pressing_obstacles(self.slots, self.active_rows, self.slack)
+
+
+#: a slot's slack above this (m) counts its obstacle as pressing on the plan
+PRESSING_SLACK = 1e-6
+
+
+def pressing_obstacles(slots: Array, active_rows: Array, slack: Array) -> list[int]:
+    """The obstacles (their indices) of the used slots whose rows hold with equality in a
+    plan or carry a slack above `PRESSING_SLACK` (``slots``, ``active_rows``, ``slack``:
+    (K,) each, as `ObstacleStep`'s)."""
+    return [int(i) for i, a, s in zip(slots, active_rows, slack, strict=True)
+            if i >= 0 and (a > 0 or s > PRESSING_SLACK)]
+
 
 class ObstacleArrays(NamedTuple):
     """The obstacles as arrays (``M`` = their number)."""

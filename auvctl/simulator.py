@@ -183,8 +183,6 @@ STUCK_KIND = "stuck"
 UNSTUCK_KIND = "unstuck"
 #: the stretch before a stuck event over which its text gives the error's growth, s
 STUCK_GROWTH_WINDOW = 5.0
-#: a slot's slack above this (m) counts its obstacle as pressing in a stuck event's text
-SLACK_TOL = 1e-6
 
 
 @dataclass
@@ -449,9 +447,7 @@ def stuck_text(res: SimulationResult, k: int, step: ObstacleStep) -> str:
     speed, the obstacles whose rows are active (or slack), and the position error with its
     growth over the last `STUCK_GROWTH_WINDOW` seconds."""
     speed = float(np.linalg.norm(res.nu[k, :3]))
-    pressing = [int(o) for o, a, s in zip(step.slots, step.active_rows, step.slack,
-                                          strict=True)
-                if o >= 0 and (a > 0 or s > SLACK_TOL)]
+    pressing = step.pressing
     which = (", ".join(f"obstacles[{o}]" for o in pressing) + " active" if pressing
              else "no obstacle's rows active")
     error = np.linalg.norm(res.eta[: k + 1, :3] - res.desired[: k + 1, :3], axis=1)

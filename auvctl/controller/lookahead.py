@@ -176,10 +176,7 @@ class LookAhead:
             return np.inf
         p = np.asarray(p, dtype=float)
         d = self._offsets(arr, t, p[None])[0]
-        dz = t * arr.velocity[:, 2]
-        grow = self.grow + self.reach
-        depth = (((p[2] >= arr.z_range[:, 0] + dz - grow) & (p[2] <= arr.z_range[:, 1] + dz + grow))
-                 | ~arr.cylinder)
+        depth = self._in_depth(arr, p[2:3], t, self.grow + self.reach)[0]
         gaps = np.sqrt(_row_dots(d, d)) - arr.radius - self.grow
         return float(np.min(gaps[depth], initial=np.inf))
 
@@ -209,13 +206,16 @@ class LookAhead:
         d[:, arr.cylinder, 2] = 0.0
         return d
 
-    def _in_depth(self, arr: ObstacleArrays, z: Array, t: float) -> Array:
+    def _in_depth(self, arr: ObstacleArrays, z: Array, t: float,
+                  grow: float | None = None) -> Array:
         """`Obstacle.in_depth` of each of the depths ``z`` (P,), m, at time ``t`` (s), for
-        every obstacle (P, M)."""
+        every obstacle (P, M), the spans grown by ``grow`` (m; default the rows'
+        inflation)."""
+        grow = self.grow if grow is None else grow
         dz = t * arr.velocity[:, 2]
         z = np.asarray(z, dtype=float)[:, None]
-        within = ((z >= arr.z_range[:, 0] + dz - self.grow)
-                  & (z <= arr.z_range[:, 1] + dz + self.grow))
+        within = ((z >= arr.z_range[:, 0] + dz - grow)
+                  & (z <= arr.z_range[:, 1] + dz + grow))
         return within | ~arr.cylinder
 
     def _clear_goal(self, t: float, goal: Array,

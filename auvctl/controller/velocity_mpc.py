@@ -63,7 +63,7 @@ from auvctl.controller.lpv import (
 )
 from auvctl.controller.solvers import FORMULATIONS
 from auvctl.kinematics import Array, rotation_zyx
-from auvctl.obstacles import ObstacleStep
+from auvctl.obstacles import ObstacleStep, pressing_obstacles
 from auvctl.reference import Reference
 from auvctl.vehicle import Vehicle
 
@@ -830,17 +830,16 @@ class VelocityFormMPC:
     def _obstacle_step(self, pair: PairOutcome, x: Array, y_d: Array) -> ObstacleStep:
         """The step's `ObstacleStep`: the rows of the QP whose plan was applied, and the
         stuck monitor's verdict."""
-        block = rows = self.options.obstacles
+        rows = self.options.obstacles
         qp = self.mpc if pair.mpc_ok or pair.source is None else pair.source
         active, slack = qp.qp.block_state()
-        against = [int(i) for i, a, s in zip(block.slots, active, slack, strict=True)
-                   if i >= 0 and (a > 0 or s > OBSTACLE_WITNESS_TOL)]
+        against = pressing_obstacles(rows.slots, active, slack)
         v = rotation_zyx(*x[3:6]) @ x[6:9]  # NED, m/s
         if against and all(rows.obstacles[i].shape == "cylinder" for i in against):
             v[2] = 0.0  # along a pillar's axis is no way past it
         stuck = self.stuck.update(float(np.linalg.norm(v)),
                                   float(np.linalg.norm(y_d[:3] - x[:3])), against)
-        return ObstacleStep(block.slots.copy(), active, slack, self._aim.copy(), stuck,
+        return ObstacleStep(rows.slots.copy(), active, slack, self._aim.copy(), stuck,
                             self.stuck.reason)
 
 
