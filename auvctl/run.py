@@ -19,7 +19,14 @@ from auvctl.jit import kernels_from
 from auvctl.reference import Docking, Reference, Spiral, SpiralReference, Waypoints
 from auvctl.scenario import LoadedScenario, Scenario, observer_metadata
 from auvctl.sensors import MeasurementModel, measurement_rng
-from auvctl.simulator import COMPILE_AFTER, Plant, SimulationResult, StepCallback, simulate
+from auvctl.simulator import (
+    COMPILE_AFTER,
+    Plant,
+    RowCallback,
+    SimulationResult,
+    StepCallback,
+    simulate,
+)
 from auvctl.stiffness import WAVE_SIGMAS, restoring_bound, stable_substeps, stiffest_rate
 from auvctl.vehicle import Vehicle, load_vehicle
 
@@ -282,6 +289,7 @@ def run_scenario(
     on_step: StepCallback | None = None,
     controller: Controller | None = None,
     run: Run | None = None,
+    on_row: RowCallback | None = None,
 ) -> SimulationResult:
     """Simulate a loaded scenario.
 
@@ -295,6 +303,8 @@ def run_scenario(
     run : Run, optional
         Parts already built by `build_run` (the bench times them); ``controller`` is then
         ignored.
+    on_row : callable, optional
+        Called with each complete row (`auvctl.simulator.simulate`; the live view).
 
     Returns
     -------
@@ -309,7 +319,7 @@ def run_scenario(
     res = simulate(
         run.plant, run.controller, x0, s.simulation.Ts, s.simulation.steps,
         substeps, on_step, sensor=run.sensor, estimator=run.estimator,
-        faults=faults_from(s.faults),
+        faults=faults_from(s.faults), on_row=on_row,
     )
     res.metadata = {
         "auvctl_version": __version__,

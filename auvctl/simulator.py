@@ -394,6 +394,8 @@ class SimulationResult:
 
 
 StepCallback = Callable[[int, int, float, ControlStep, float], None]
+#: ``on_row(result, k)``: row ``k`` of ``result`` is complete (read it, do not change it)
+RowCallback = Callable[["SimulationResult", int], None]
 
 
 def _record(res: SimulationResult, k: int, out: ControlStep,
@@ -562,6 +564,7 @@ def simulate(
     sensor: MeasurementModel | None = None,
     estimator: Estimator | None = None,
     faults: Sequence[ThrusterFault] = (),
+    on_row: RowCallback | None = None,
 ) -> SimulationResult:
     """Close the loop for ``steps`` control intervals.
 
@@ -602,6 +605,9 @@ def simulate(
     faults : sequence of ThrusterFault, optional
         Thruster faults (a vehicle with thrusters only; a known one needs a controller
         with ``set_input_bounds``).
+    on_row : callable, optional
+        ``on_row(result, k)`` once row ``k`` is recorded, after ``on_step`` (the live
+        view reads the row from there; it sees the rows being filled, not a copy).
 
     Returns
     -------
@@ -649,6 +655,8 @@ def simulate(
             u, tau = _record(res, k, out, thrusters)
             if on_step is not None:
                 on_step(k, n, t, out, dt)
+            if on_row is not None:
+                on_row(res, k)
             if k == n - 1:
                 break
             x_next = plant.advance(x, u, Ts, substeps)

@@ -19,6 +19,7 @@ import time
 import warnings
 from collections import Counter
 from collections.abc import Callable, Iterator
+from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -49,6 +50,13 @@ def paragraphs(*texts: str) -> str:
 out = Console(highlight=False)
 # messages are never wrapped: a path or key split over two lines cannot be copied
 err = Console(stderr=True, highlight=False, soft_wrap=True)
+
+class WireFrames(StrEnum):
+    """The frame conventions of the ROS messages (`auvctl.ros.frames.FRAMES`)."""
+
+    ned = "ned"
+    enu = "enu"
+
 
 FastOption = Annotated[
     bool,

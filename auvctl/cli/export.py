@@ -2,20 +2,13 @@
 
 from __future__ import annotations
 
-from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
 
 import typer
 from rich.markup import escape
 
-from auvctl.cli.common import out, paragraphs, user_errors
-
-
-class WireFrames(StrEnum):
-    ned = "ned"
-    enu = "enu"
-
+from auvctl.cli.common import WireFrames, out, paragraphs, user_errors
 
 HELP = paragraphs(
     "Write a log as an MCAP file of ROS 2 messages, for Foxglove or ros2 bag play.",

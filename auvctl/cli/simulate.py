@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from contextlib import nullcontext
+from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -11,6 +13,7 @@ from rich.markup import escape
 from auvctl.cli.common import (
     FastOption,
     SetOption,
+    WireFrames,
     check_writable,
     end_run,
     err,
@@ -35,8 +38,10 @@ EPILOG = (
     "auvctl simulate scenarios/case1_spiral.toml -o outputs/spiral.h5\n\n"
     "auvctl simulate case1_spiral --set controller.type=baseline --set controller.R=0.5\n\n"
     "auvctl simulate case2_test1 --set simulation.duration=30 --seed 3 --quiet\n\n"
-    "auvctl simulate --from outputs/case2_test2.h5   (re-run a log's stored scenario)"
+    "auvctl simulate --from outputs/case2_test2.h5   (re-run a log's stored scenario)\n\n"
+    "auvctl simulate case1_obstacles --live   (watch it in Foxglove: ws://127.0.0.1:8765)"
 )
+LIVE = "Live view (Foxglove)"
 
 
 #: the shipped scenarios, named in the help (listed here, not asked of `auvctl.scenario`,
@@ -74,13 +79,47 @@ QuietOption = Annotated[
 ]
 
 
+class LivePace(StrEnum):
+    real = "real"
+    fast = "fast"
+
+
+LiveOption = Annotated[
+    bool, typer.Option("--live", help="Stream the run to Foxglove while it goes: a "
+                       "Foxglove WebSocket server on 127.0.0.1 with the channels of "
+                       "auvctl export (docs/foxglove.md).", rich_help_panel=LIVE)
+]
+PortOption = Annotated[
+    int | None,
+    typer.Option("--port", min=0, max=65535, help="Port of the live view (default 8765; "
+                 "0: any free port, printed).", show_default=False, rich_help_panel=LIVE),
+]
+PaceOption = Annotated[
+    LivePace,
+    typer.Option("--pace", help="real: one simulated second per second of wall time; "
+                 "fast: as fast as the run goes.", rich_help_panel=LIVE),
+]
+WaitOption = Annotated[
+    bool, typer.Option("--wait", help="Hold the first step until a client subscribes.",
+                       rich_help_panel=LIVE)
+]
+FramesOption = Annotated[
+    WireFrames, typer.Option("--frames", help="Frame convention of the live messages: ned or "
+                      "enu, as auvctl export --frames.", rich_help_panel=LIVE),
+]
+
+
 def simulate(scenario: ScenarioArg = None, set_: SetOption = None, output: OutputOption = None,
              seed: SeedOption = None, from_log: FromOption = None, quiet: QuietOption = False,
-             fast: FastOption = False) -> None:
+             fast: FastOption = False, live: LiveOption = False, port: PortOption = None,
+             pace: PaceOption = LivePace.real, wait: WaitOption = False,
+             frames: FramesOption = WireFrames.ned) -> None:
     """Simulate one scenario, print a summary and write the HDF5 log."""
     if (scenario is None) == (from_log is None):
         raise typer.BadParameter("give a SCENARIO or --from LOG.h5 (one of them)",
                                  param_hint="SCENARIO")
+    if not live and (port is not None or wait):
+        raise typer.BadParameter("--port and --wait go with --live", param_hint="--live")
     overrides = with_fast(set_, fast) + ([f"simulation.seed={seed}"] if seed is not None
                                          else [])
     with user_errors():
@@ -93,9 +132,10 @@ def simulate(scenario: ScenarioArg = None, set_: SetOption = None, output: Outpu
         if not quiet:
             err.print(f"simulating [bold]{escape(s.name)}[/] ({s.controller.type} "
                       f"controller, {s.simulation.duration:g} s, {s.simulation.steps} steps)")
+        view = _live_view(loaded, port, pace.value, wait, frames.value) if live else None
         progress = run_progress(s.name, s.simulation.steps, s.simulation.Ts, quiet)
-        with progress as (report, caught):
-            result = run_scenario(loaded, on_step=report)
+        with view or nullcontext(), progress as (report, caught):
+            result = run_scenario(loaded, on_step=report, on_row=view)
     end_run(result, path, caught, quiet=quiet, substeps=s.simulation.substeps,
             after_write=link_latest if output is None else None)
 
@@ -112,3 +152,20 @@ def _load_checked(scenario: str | None, overrides: list[str], from_log: Path | N
     warn_scenario(loaded)
     warn_gaps(loaded)
     return loaded
+
+
+def _live_view(loaded: Any, port: int | None, pace: str, wait: bool, frames: str) -> Any:
+    """The live view of ``loaded``'s run, serving before the run starts (its address
+    printed, also when quiet: a client needs it)."""
+    from auvctl.live import DEFAULT_PORT, LiveView
+    from auvctl.obstacles import obstacles_from
+    from auvctl.vehicle import load_vehicle
+
+    s = loaded.scenario
+    model = (load_vehicle(s.vehicle), s.simulation.Ts)
+    view = LiveView(obstacles_from(s.obstacles), model,
+                    port=DEFAULT_PORT if port is None else port, frames=frames, pace=pace,
+                    wait=wait, name=f"auvctl {s.name}")
+    err.print(f"live view on [bold]{view.url}[/] (Foxglove: Open connection, Foxglove "
+              f"WebSocket){'; waiting for a client' if wait else ''}", soft_wrap=True)
+    return view

@@ -1,0 +1,227 @@
+"""A run streamed live to Foxglove while it goes (docs/foxglove.md).
+
+`LiveView` is a Foxglove WebSocket server (the Foxglove SDK, ``foxglove-sdk``) bound to
+127.0.0.1 by default. Given to `auvctl.run.run_scenario` as ``on_row``, it sends each
+row of the run as the messages `auvctl export` writes for that row (`auvctl.export`: the
+same channels, the same ROS 2 schemas and CDR encoding, stamped with the simulated time),
+so a live view and an exported file of one run carry the same messages.
+
+It only reads the rows: the run's numbers, and so its log, are the same with and without
+it. While no client is subscribed it builds no message; what it costs then is one counter
+test per step (and the pacing, ``pace="real"``).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any, Literal
+
+from auvctl.errors import AuvctlError
+from auvctl.kinematics import Array
+from auvctl.obstacles import Obstacle
+from auvctl.ros import frames as fr
+from auvctl.simulator import SimulationResult
+
+#: how the rows are sent: ``real`` at the pace of the simulated time (row ``k`` at
+#: ``k Ts`` s of wall time after the first), ``fast`` as fast as the run goes
+Pace = Literal["real", "fast"]
+PACES: tuple[str, ...] = ("real", "fast")
+
+#: the default port of a Foxglove WebSocket server
+DEFAULT_PORT = 8765
+
+
+#: a client subscribes to its channels in one burst: ``wait`` goes on once none has
+#: come for this long after the first, s
+SETTLE = 0.25
+
+
+class _Subscriptions:
+    """The server's listener: counts the subscriptions (of any client, to any channel),
+    and wakes a run waiting for the first."""
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.last = 0.0
+        self._lock = threading.Lock()
+        self.first = threading.Event()
+
+    def on_subscribe(self, client: Any, channel: Any) -> None:
+        with self._lock:
+            self.count += 1
+            self.last = time.monotonic()
+        self.first.set()
+
+    def wait(self) -> None:
+        """Return once a client has subscribed, and its burst of subscriptions is over."""
+        self.first.wait()
+        while (ahead := self.last + SETTLE - time.monotonic()) > 0:
+            time.sleep(ahead)
+
+    def on_unsubscribe(self, client: Any, channel: Any) -> None:
+        with self._lock:
+            self.count = max(0, self.count - 1)
+
+
+class LiveView:
+    """A Foxglove WebSocket server that streams a run's rows.
+
+    Parameters
+    ----------
+    obstacles : list of Obstacle
+        The run's obstacles (``/obstacles``; none: no such channel).
+    model : tuple (Vehicle, float), optional
+        The controller's model vehicle and its step ``Ts`` (s), to compute
+        ``/predicted_path`` (None: no such channel).
+    host : str
+        Address to bind; 127.0.0.1 keeps the stream on this machine.
+    port : int
+        TCP port; 0 picks a free one (`port` tells which).
+    frames : {"ned", "enu"}
+        Frame convention of the messages, as ``auvctl export --frames``.
+    pace : {"real", "fast"}
+        See `Pace`.
+    wait : bool
+        Hold the first row until a client has subscribed (and `SETTLE` s more without a
+        new subscription, so that all its channels get row 0).
+    name : str
+        The server's name, shown by the client.
+
+    Raises
+    ------
+    AuvctlError
+        The server cannot bind ``host:port`` (in use, or not an address of this machine).
+    """
+
+    def __init__(self, obstacles: list[Obstacle], model: tuple[Any, float] | None = None, *,
+                 host: str = "127.0.0.1", port: int = DEFAULT_PORT, frames: fr.Frames = "ned",
+                 pace: Pace = "real", wait: bool = False, name: str = "auvctl") -> None:
+        import foxglove
+
+        if pace not in PACES:
+            raise ValueError(f"pace must be one of {PACES}, not {pace!r}")
+        self.frames, self.pace, self.wait = frames, pace, wait
+        self.obstacles, self.model = obstacles, model
+        self._subs = _Subscriptions()
+        self._context = foxglove.Context()
+        try:
+            self._server = foxglove.start_server(name=name, host=host, port=port,
+                                                 context=self._context,
+                                                 server_listener=self._subs)
+        except Exception as exc:  # the SDK raises its own error type for a bind failure
+            raise AuvctlError(f"--live: cannot serve on {host}:{port}: {exc}") from None
+        self.host = host
+        self.port: int = self._server.port
+        self._channels: dict[str, Any] = {}
+        self._encoders: dict[str, Any] = {}
+        self._start: float | None = None
+        self.sent = 0
+
+    @property
+    def url(self) -> str:
+        """The address a Foxglove client opens."""
+        return f"ws://{self.host}:{self.port}"
+
+    def _channel(self, topic: str, datatype: str) -> Any:
+        """The channel of ``topic``, made (and advertised) the first time."""
+        ch = self._channels.get(topic)
+        if ch is None:
+            import foxglove
+            from mcap_ros2._dynamic import serialize_dynamic
+
+            from auvctl.export import MSG_DEFINITIONS
+
+            text = MSG_DEFINITIONS[datatype]
+            if datatype not in self._encoders:
+                self._encoders[datatype] = serialize_dynamic(datatype, text)[datatype]
+            ch = foxglove.Channel(topic, message_encoding="cdr", context=self._context,
+                                  schema=foxglove.Schema(name=datatype, encoding="ros2msg",
+                                                         data=text.encode()))
+            self._channels[topic] = ch
+        return ch
+
+    def advertise(self, res: SimulationResult) -> None:
+        """Make every channel of the run's rows (from row 0 of ``res``), so that a client
+        sees them all before the first message."""
+        for topic, datatype, _msg in self._messages(res, 0):
+            self._channel(topic, datatype)
+
+    def _messages(self, res: SimulationResult, k: int) -> Any:
+        from auvctl.export import step_messages
+
+        yield from step_messages(res, k, self.frames, self.obstacles)
+        if self.model is not None:
+            msg = _path_message(res, k, self.frames, self.model)
+            if msg is not None:
+                yield "/predicted_path", "nav_msgs/Path", msg
+
+    def __call__(self, res: SimulationResult, k: int) -> None:
+        """Send row ``k`` of ``res`` (the run's ``on_row``)."""
+        if k == 0:
+            self.advertise(res)
+            if self.wait:
+                self._subs.wait()
+        if self._subs.count:
+            from auvctl.export import ns_of_time
+
+            ns = ns_of_time(float(res.time[k]))
+            for topic, datatype, msg in self._messages(res, k):
+                ch = self._channel(topic, datatype)
+                if ch.has_sinks():
+                    ch.log(self._encoders[datatype](msg), log_time=ns)
+                    self.sent += 1
+        self._pace(float(res.time[k]))
+
+    def _pace(self, t: float) -> None:
+        """Hold row ``k`` until ``t_k`` s of wall time after row 0 (``pace="real"``)."""
+        now = time.perf_counter()
+        if self._start is None:
+            self._start = now - t
+        if self.pace == "real":
+            ahead = self._start + t - now
+            if ahead > 0:
+                time.sleep(ahead)
+
+    def close(self) -> None:
+        """Stop the server (the clients see the connection close)."""
+        self._server.stop()
+
+    def __enter__(self) -> LiveView:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _path_message(res: SimulationResult, k: int, frames: fr.Frames,
+                  model: tuple[Any, float]) -> dict[str, Any] | None:
+    import numpy as np
+
+    from auvctl.controller.lpv import lpv_model, predicted_outputs
+    from auvctl.export import FRAME_IDS, _header, ns_of_time, pose_stamped
+
+    dnu = res.dnu[k]
+    if not np.all(np.isfinite(dnu)):
+        return None
+    x = row_state(res, k)
+    x_prev = row_state(res, k - 1) if k > 0 else x
+    ys = predicted_outputs(lpv_model(model[0], x, model[1]), x, x_prev, dnu)
+    ns = ns_of_time(float(res.time[k]))
+    return {"header": _header(ns, FRAME_IDS[frames][0]),
+            "poses": [pose_stamped(y, ns, frames) for y in ys]}
+
+
+def row_state(res: SimulationResult, k: int) -> Array:
+    """The state the controller got at row ``k`` (12,): the estimate, else the
+    measurement, else the true state."""
+    import numpy as np
+
+    for eta, nu in ((res.estimated_eta, res.estimated_nu),
+                    (res.measured_eta, res.measured_nu), (res.eta, res.nu)):
+        if eta is not None and nu is not None:
+            return np.concatenate((eta[k], nu[k]))
+    raise AssertionError("unreachable: the true state is always there")
+
+
+__all__ = ["DEFAULT_PORT", "PACES", "LiveView", "Pace"]
