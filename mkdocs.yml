@@ -71,6 +71,7 @@ nav:
       - Robustness: robustness.md
       - Speed: speed.md
   - ROS 2: ros.md
+  - Foxglove: foxglove.md
   - Development: development.md
   - API reference:
       - Overview: api/index.md
