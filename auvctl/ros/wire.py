@@ -25,6 +25,7 @@ from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 from auvctl.controller.base import SolveRecord
 from auvctl.kinematics import Array
 from auvctl.ros import frames as fr
+from auvctl.ros import status as st
 
 #: the topics of docs/ros.md, by role; each name is the ROS parameter ``topics.<role>``
 TOPICS = {
@@ -42,7 +43,7 @@ TOPICS = {
 #: frame ids of the two conventions (`auvctl.ros.frames.FRAME_IDS`)
 FRAME_IDS = fr.FRAME_IDS
 #: the diagnostics status of one QP is named ``auvctl_controller/<qp>``
-DIAG_PREFIX = "auvctl_controller/"
+DIAG_PREFIX = st.DIAG_PREFIX
 #: how long (s) a RuntimeError of the bindings waits for a shutdown under way to show
 #: (`shutdown_as_interrupt`)
 SHUTDOWN_GRACE = 1.0
@@ -319,22 +320,19 @@ def path_msg(etas: Array, header: Header, frames: str) -> Path:
 
 
 def _kv(key: str, value: object) -> KeyValue:
-    return KeyValue(key=key, value=repr(value) if isinstance(value, float) else str(value))
+    return KeyValue(key=key, value=st.value_text(value))
 
 
 def status(name: str, level, message: str, **values: object) -> DiagnosticStatus:
-    return DiagnosticStatus(level=level, name=name, message=message, hardware_id="auvctl",
+    return DiagnosticStatus(level=level, name=name, message=message, hardware_id=st.HARDWARE_ID,
                             values=[_kv(k, v) for k, v in values.items()])
 
 
 def solve_status(qp: str, rec: SolveRecord) -> DiagnosticStatus:
-    """One QP's outcome: OK when optimal without fallback, WARN otherwise."""
-    ok = rec.status.name in ("OPTIMAL", "SKIPPED") and rec.fallback.name == "NONE"
-    return status(DIAG_PREFIX + qp, OK if ok else WARN,
-                  f"{rec.status.name.lower()}, fallback {rec.fallback.name.lower()}",
-                  status=int(rec.status), fallback=int(rec.fallback),
-                  iterations=int(rec.iterations), time=float(rec.time),
-                  objective=float(rec.objective), reason=str(rec.message))
+    """One QP's outcome (`auvctl.ros.status.solve_status`, which the MCAP export shares):
+    OK when optimal without fallback, WARN otherwise."""
+    s = st.solve_status(qp, rec)
+    return status(s.name, bytes([s.level]), s.message, **s.values)
 
 
 def diagnostics_msg(header: Header, statuses: list[DiagnosticStatus]) -> DiagnosticArray:
