@@ -12,16 +12,19 @@ thruster commands, when the log has them) as std_msgs/Float64MultiArray, ``/obst
 controller node computes them). Frames and frame ids are those of the nodes
 (`auvctl.ros.frames`): NED/FRD or REP-103's ENU/FLU.
 
-The messages are CDR-encoded by ``mcap_ros2`` from the ROS 2 ``.msg`` definitions below
-(`MSG_DEFINITIONS`), in zstd-compressed chunks. The scenario text and the log's root
-attributes are the MCAP metadata records ``scenario`` and ``auvctl_log``.
+The messages are built as dicts (`step_messages`, `path_message`: a live stream reuses
+them), CDR-encoded by ``mcap_ros2`` from the ROS 2 ``.msg`` definitions below
+(`MSG_DEFINITIONS`) and written in time order, in zstd-compressed chunks. The scenario
+text and the log's root attributes are the MCAP metadata records ``scenario`` and
+``auvctl_log``.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import h5py
 import numpy as np
@@ -33,6 +36,9 @@ from auvctl.obstacles import Obstacle, ObstacleSettings, obstacles_from
 from auvctl.ros import frames as fr
 from auvctl.ros.solids import solid_of_obstacle
 from auvctl.simulator import SimulationResult
+
+if TYPE_CHECKING:
+    from auvctl.vehicle import Vehicle
 
 #: the own fields of each message type used, every field type fully qualified (the ROS 2
 #: ``.msg`` text of the standard packages, without the comments and with only the Marker
@@ -222,38 +228,76 @@ def obstacle_markers(obstacles: list[Obstacle], t: float, ns: int,
     return {"markers": out}
 
 
-def _controller_state(res: SimulationResult) -> Array:
-    """The state the controller got each step (n, 12): the estimate, else the
-    measurement, else the true state."""
-    for eta, nu in ((res.estimated_eta, res.estimated_nu),
-                    (res.measured_eta, res.measured_nu), (res.eta, res.nu)):
-        if eta is not None and nu is not None:
-            return np.hstack((eta, nu))
-    raise AssertionError("unreachable: the true state is always there")
+@dataclass(frozen=True)
+class PathModel:
+    """What `predicted_outputs` needs besides the log: the scenario's vehicle and its
+    control period ``Ts`` (s)."""
+
+    vehicle: Vehicle
+    Ts: float
 
 
-def predicted_positions(res: SimulationResult) -> Iterator[tuple[int, Array]]:
-    """``(k, y(k+j|k))`` (N, 6) for each step whose plan is finite, as the controller
-    node computes its predicted path (`auvctl.controller.lpv.predicted_outputs` at the
-    state it got, ``x(k-1)`` being ``x(k)`` at the first step). Nothing when the
-    scenario's vehicle file cannot be loaded."""
-    from auvctl.controller.lpv import lpv_model, predicted_outputs
+def path_model(res: SimulationResult) -> PathModel | None:
+    """The `PathModel` of the log's scenario; None when its vehicle file cannot be
+    loaded (no path then)."""
     from auvctl.scenario import scenario_from_text
     from auvctl.vehicle import load_vehicle
 
     try:
         s = scenario_from_text(res.metadata["scenario"], "stored scenario").scenario
-        vehicle = load_vehicle(s.vehicle)
+        return PathModel(load_vehicle(s.vehicle), s.simulation.Ts)
     except InputError:
+        return None
+
+
+def _controller_state(res: SimulationResult, k: int) -> Array:
+    """The state (12,) the controller got at step ``k``: the estimate, else the
+    measurement, else the true state."""
+    for eta, nu in ((res.estimated_eta, res.estimated_nu),
+                    (res.measured_eta, res.measured_nu), (res.eta, res.nu)):
+        if eta is not None and nu is not None:
+            return np.concatenate((eta[k], nu[k]))
+    raise AssertionError("unreachable: the true state is always there")
+
+
+def predicted_row(res: SimulationResult, k: int, model: PathModel) -> Array | None:
+    """``y(k+j|k)`` (N, 6), j = 1..N, of row ``k``'s plan, as the controller node
+    computes its predicted path (`auvctl.controller.lpv.predicted_outputs` at the state
+    it got, ``x(k-1)`` being ``x(k)`` at the first step); None when the plan is not
+    finite."""
+    from auvctl.controller.lpv import lpv_model, predicted_outputs
+
+    dnu = res.dnu[k]
+    if not np.all(np.isfinite(dnu)):
+        return None
+    x = _controller_state(res, k)
+    x_prev = _controller_state(res, k - 1) if k > 0 else x
+    return predicted_outputs(lpv_model(model.vehicle, x, model.Ts), x, x_prev, dnu)
+
+
+def predicted_positions(res: SimulationResult) -> Iterator[tuple[int, Array]]:
+    """``(k, y(k+j|k))`` (N, 6) for each step whose plan is finite (`predicted_row`).
+    Nothing when the scenario's vehicle file cannot be loaded."""
+    model = path_model(res)
+    if model is None:
         return
-    x = _controller_state(res)
     for k in range(len(res.time)):
-        dnu = res.dnu[k]
-        if not np.all(np.isfinite(dnu)):
-            continue
-        x_prev = x[k - 1] if k > 0 else x[k]
-        yield k, predicted_outputs(lpv_model(vehicle, x[k], s.simulation.Ts), x[k], x_prev,
-                                   dnu)
+        ys = predicted_row(res, k, model)
+        if ys is not None:
+            yield k, ys
+
+
+def path_message(res: SimulationResult, k: int, frames: fr.Frames,
+                 model: PathModel) -> dict[str, Any] | None:
+    """nav_msgs/Path ``/predicted_path`` of row ``k`` (`predicted_row`), in the world
+    frame, stamped ``t_k`` (each pose too, as the node stamps them); None when row
+    ``k``'s plan is not finite. ``model``: `path_model` of the log."""
+    ys = predicted_row(res, k, model)
+    if ys is None:
+        return None
+    ns = ns_of_time(float(res.time[k]))
+    return {"header": _header(ns, FRAME_IDS[frames][0]),
+            "poses": [pose_stamped(y, ns, frames) for y in ys]}
 
 
 def _text(v: Any) -> str:
@@ -273,12 +317,17 @@ def root_attributes(path: str | Path) -> dict[str, str]:
 def step_messages(res: SimulationResult, k: int, frames: fr.Frames,
                   obstacles: list[Obstacle] | None = None,
                   ) -> Iterator[tuple[str, str, dict[str, Any]]]:
-    """``(topic, pkg/Type, message)`` of every message of row ``k`` but the path; the
-    obstacles' markers at ``t_k`` when ``obstacles`` is not empty."""
-    ns = ns_of_time(float(res.time[k]))
+    """``(topic, pkg/Type, message)`` of every message of row ``k`` but the path
+    (`path_message`).
+
+    With ``obstacles`` (`log_obstacles`) not empty: their markers at ``t_k`` on
+    ``/obstacles``.
+    """
+    t = float(res.time[k])
+    ns = ns_of_time(t)
     if obstacles:
         yield ("/obstacles", "visualization_msgs/MarkerArray",
-               obstacle_markers(obstacles, float(res.time[k]), ns, frames))
+               obstacle_markers(obstacles, t, ns, frames))
     yield "/clock", "rosgraph_msgs/Clock", {"clock": _time(ns)}
     yield "/odometry", "nav_msgs/Odometry", odometry(res.eta[k], res.nu[k], ns, frames)
     yield "/tf", "tf2_msgs/TFMessage", transform(res.eta[k], ns, frames)
@@ -294,18 +343,9 @@ def step_messages(res: SimulationResult, k: int, frames: fr.Frames,
         yield "/thrust", "std_msgs/Float64MultiArray", thrust(res.thrust[k])
 
 
-def _path_messages(res: SimulationResult,
-                   frames: fr.Frames) -> Iterator[tuple[int, dict[str, Any]]]:
-    """``(k, nav_msgs/Path)`` of each step with a finite plan (`predicted_positions`)."""
-    world = FRAME_IDS[frames][0]
-    for k, ys in predicted_positions(res):
-        ns = ns_of_time(float(res.time[k]))
-        yield k, {"header": _header(ns, world),
-                  "poses": [pose_stamped(y, ns, frames) for y in ys]}
-
-
 def _write_mcap(out: Path, res: SimulationResult, attrs: dict[str, str],
                 frames: fr.Frames, path: bool) -> None:
+    """The messages of each row in turn (the row's path last), in time order."""
     from mcap.writer import CompressionType
     from mcap_ros2.writer import Writer
 
@@ -315,15 +355,16 @@ def _write_mcap(out: Path, res: SimulationResult, attrs: dict[str, str],
         w.add_metadata("scenario", {"text": res.metadata["scenario"]})
         w.add_metadata("auvctl_log", attrs)
         obstacles = log_obstacles(res)
+        model = path_model(res) if path else None
         for k in range(len(res.time)):
             ns = ns_of_time(float(res.time[k]))
-            for topic, datatype, msg in step_messages(res, k, frames, obstacles):
-                w.write_message(topic, schemas[datatype], msg, log_time=ns,
-                                publish_time=ns, sequence=k)
-        for k, msg in _path_messages(res, frames) if path else ():
-            ns = ns_of_time(float(res.time[k]))
-            w.write_message("/predicted_path", schemas["nav_msgs/Path"], msg, log_time=ns,
-                            publish_time=ns, sequence=k)
+            messages = step_messages(res, k, frames, obstacles)
+            msg = None if model is None else path_message(res, k, frames, model)
+            if msg is not None:
+                messages = (*messages, ("/predicted_path", "nav_msgs/Path", msg))
+            for topic, datatype, m in messages:
+                w.write_message(topic, schemas[datatype], m, log_time=ns, publish_time=ns,
+                                sequence=k)
         w.finish()
 
 

@@ -14,6 +14,7 @@ from cli_helpers import invoke, no_traceback
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
+from auvctl import export
 from auvctl.log import read_log
 from auvctl.ros import frames as fr
 
@@ -264,3 +265,14 @@ def test_obstacles_are_markers_where_they_are_at_each_step(tmp_path):
             ned = c[:2] + t * v[:2]  # north, east of the centre (or axis)
             np.testing.assert_allclose(_xyz(mk.pose.position)[:2], ned[::-1], rtol=0,
                                        atol=1e-12)  # ENU: east, north
+
+
+def test_a_plan_that_is_not_finite_has_no_path(log):
+    res = read_log(log)
+    res.dnu[3] = np.nan
+    model = export.path_model(res)
+    assert export.path_message(res, 3, "ned", model) is None
+    assert [k for k, _ in export.predicted_positions(res)] == [k for k in range(len(res.time))
+                                                              if k != 3]
+    m = export.path_message(res, 4, "enu", model)
+    assert m["header"]["frame_id"] == "map" and len(m["poses"]) == res.dnu.shape[1]
