@@ -6,8 +6,10 @@
 the log has them) as nav_msgs/Odometry, ``/reference`` (``y^d``) and ``/reachable`` (``r``)
 as geometry_msgs/PoseStamped, ``/wrench`` (``tau``) as geometry_msgs/WrenchStamped, ``/tf``
 (world -> body) as tf2_msgs/TFMessage, ``/clock`` as rosgraph_msgs/Clock, ``/thrust`` (the
-thruster commands, when the log has them) as std_msgs/Float64MultiArray, ``/obstacles``
-(the run's obstacles at ``t_k``, when it has some) as visualization_msgs/MarkerArray and
+thruster commands, when the log has them) as std_msgs/Float64MultiArray, ``/diagnostics``
+(each QP's outcome, as the controller node reports it) as diagnostic_msgs/DiagnosticArray,
+``/error`` (``eta - y^d``) as std_msgs/Float64MultiArray, ``/obstacles`` (the run's
+obstacles at ``t_k``, when it has some) as visualization_msgs/MarkerArray and
 ``/predicted_path`` as nav_msgs/Path (the positions the plan of each step predicts, as the
 controller node computes them). Frames and frame ids are those of the nodes
 (`auvctl.ros.frames`): NED/FRD or REP-103's ENU/FLU.
@@ -29,20 +31,23 @@ from typing import TYPE_CHECKING, Any
 import h5py
 import numpy as np
 
+from auvctl.controller.base import Fallback, SolveRecord, SolveStatus
 from auvctl.errors import AuvctlError, InputError
 from auvctl.files import atomic_write
 from auvctl.kinematics import Array
+from auvctl.metrics import pose_errors
 from auvctl.obstacles import Obstacle, ObstacleSettings, obstacles_from
 from auvctl.ros import frames as fr
 from auvctl.ros.solids import solid_of_obstacle
-from auvctl.simulator import SimulationResult
+from auvctl.ros.status import HARDWARE_ID, solve_status
+from auvctl.simulator import SOLVER_MESSAGE, SimulationResult
 
 if TYPE_CHECKING:
     from auvctl.vehicle import Vehicle
 
 #: the own fields of each message type used, every field type fully qualified (the ROS 2
 #: ``.msg`` text of the standard packages, without the comments and with only the Marker
-#: constants used)
+#: constants used; DiagnosticStatus's levels all four)
 _FIELDS: dict[str, str] = {
     "builtin_interfaces/Time": "int32 sec\nuint32 nanosec",
     "std_msgs/Header": "builtin_interfaces/Time stamp\nstring frame_id",
@@ -87,6 +92,13 @@ _FIELDS: dict[str, str] = {
         "string mesh_resource\nvisualization_msgs/MeshFile mesh_file\n"
         "bool mesh_use_embedded_materials"),
     "visualization_msgs/MarkerArray": "visualization_msgs/Marker[] markers",
+    "diagnostic_msgs/KeyValue": "string key\nstring value",
+    "diagnostic_msgs/DiagnosticStatus": (
+        "byte OK=0\nbyte WARN=1\nbyte ERROR=2\nbyte STALE=3\n"
+        "byte level\nstring name\nstring message\nstring hardware_id\n"
+        "diagnostic_msgs/KeyValue[] values"),
+    "diagnostic_msgs/DiagnosticArray": ("std_msgs/Header header\n"
+                                        "diagnostic_msgs/DiagnosticStatus[] status"),
 }
 _SEPARATOR = "=" * 80
 
@@ -117,7 +129,7 @@ MSG_DEFINITIONS: dict[str, str] = {t: msg_definition(t) for t in _FIELDS}
 CHANNEL_TYPES = ("rosgraph_msgs/Clock", "nav_msgs/Odometry", "tf2_msgs/TFMessage",
                  "geometry_msgs/PoseStamped", "geometry_msgs/WrenchStamped",
                  "std_msgs/Float64MultiArray", "nav_msgs/Path",
-                 "visualization_msgs/MarkerArray")
+                 "visualization_msgs/MarkerArray", "diagnostic_msgs/DiagnosticArray")
 
 #: frame ids of the two conventions, as the nodes name them
 FRAME_IDS = fr.FRAME_IDS
@@ -180,13 +192,55 @@ def transform(eta: Array, ns: int, frames: fr.Frames) -> dict[str, Any]:
                             "transform": {"translation": _xyz(p), "rotation": _quat(q)}}]}
 
 
+def _multiarray(values: Array, label: str) -> dict[str, Any]:
+    """std_msgs/Float64MultiArray of ``values``, one dimension named ``label``."""
+    n = len(values)
+    return {"layout": {"dim": [{"label": label, "size": n, "stride": n}], "data_offset": 0},
+            "data": [float(v) for v in values]}
+
+
 def thrust(F: Array) -> dict[str, Any]:
     """std_msgs/Float64MultiArray of the thruster forces (N), one dimension ``thruster``,
     as the controller node publishes them."""
-    n = len(F)
-    return {"layout": {"dim": [{"label": "thruster", "size": n, "stride": n}],
-                       "data_offset": 0},
-            "data": [float(v) for v in F]}
+    return _multiarray(F, "thruster")
+
+
+#: the dimension label of ``/error``: what the six entries are, in which units and frame
+ERROR_LABEL = "eta - y^d: x y z (m, NED), roll pitch yaw (rad, wrapped)"
+
+
+def pose_error(e: Array) -> dict[str, Any]:
+    """std_msgs/Float64MultiArray ``/error`` of one row of `auvctl.metrics.pose_errors`:
+    ``eta - y^d`` (6,), positions in m in NED and angles in rad wrapped to [-pi, pi),
+    whatever the messages' frames (it is the project's tracking error, as the log's
+    metrics have it, not a pose on the wire)."""
+    return _multiarray(e, ERROR_LABEL)
+
+
+def solve_records(res: SimulationResult, k: int) -> dict[str, SolveRecord]:
+    """Each QP's `SolveRecord` of row ``k``, rebuilt from the log's ``/solver/<qp>``
+    series (status, fallback, time, iterations, objective, message), in the log's order
+    of the QPs (the controller's own for `VelocityFormMPC`: governor, mpc, mpc_trial)."""
+    return {qp: SolveRecord(status=SolveStatus(int(d["status"][k])),
+                            fallback=Fallback(int(d["fallback"][k])),
+                            time=float(d["time"][k]), iterations=int(d["iterations"][k]),
+                            objective=float(d["objective"][k]),
+                            message=str(d[SOLVER_MESSAGE][k]))
+            for qp, d in res.solver.items()}
+
+
+def diagnostics(records: dict[str, SolveRecord], ns: int, frames: fr.Frames,
+                ) -> dict[str, Any]:
+    """diagnostic_msgs/DiagnosticArray of the QPs' records of one step, one status per QP
+    (`auvctl.ros.status.solve_status`: the strings the controller node publishes),
+    stamped ``ns`` in the world frame as the node stamps its step's diagnostics."""
+    statuses = []
+    for qp, rec in records.items():
+        s = solve_status(qp, rec)
+        statuses.append({"level": s.level, "name": s.name, "message": s.message,
+                         "hardware_id": HARDWARE_ID,
+                         "values": [{"key": k, "value": v} for k, v in s.values.items()]})
+    return {"header": _header(ns, FRAME_IDS[frames][0]), "status": statuses}
 
 
 #: Marker's ``type`` of each obstacle shape, and its ``action`` ADD
@@ -315,13 +369,16 @@ def root_attributes(path: str | Path) -> dict[str, str]:
 
 
 def step_messages(res: SimulationResult, k: int, frames: fr.Frames,
-                  obstacles: list[Obstacle] | None = None,
+                  obstacles: list[Obstacle] | None = None, *,
+                  errors: Array | None = None,
                   ) -> Iterator[tuple[str, str, dict[str, Any]]]:
     """``(topic, pkg/Type, message)`` of every message of row ``k`` but the path
     (`path_message`).
 
     With ``obstacles`` (`log_obstacles`) not empty: their markers at ``t_k`` on
     ``/obstacles``.
+    ``errors``: `auvctl.metrics.pose_errors` ``(res)[0]``, for a caller that asks for many
+    rows (computed here for row ``k`` when None).
     """
     t = float(res.time[k])
     ns = ns_of_time(t)
@@ -341,6 +398,10 @@ def step_messages(res: SimulationResult, k: int, frames: fr.Frames,
     yield "/wrench", "geometry_msgs/WrenchStamped", wrench_stamped(res.tau[k], ns, frames)
     if res.thrust is not None:
         yield "/thrust", "std_msgs/Float64MultiArray", thrust(res.thrust[k])
+    e = (errors if errors is not None else pose_errors(res)[0])[k]
+    yield "/error", "std_msgs/Float64MultiArray", pose_error(e)
+    yield ("/diagnostics", "diagnostic_msgs/DiagnosticArray",
+           diagnostics(solve_records(res, k), ns, frames))
 
 
 def _write_mcap(out: Path, res: SimulationResult, attrs: dict[str, str],
@@ -355,10 +416,11 @@ def _write_mcap(out: Path, res: SimulationResult, attrs: dict[str, str],
         w.add_metadata("scenario", {"text": res.metadata["scenario"]})
         w.add_metadata("auvctl_log", attrs)
         obstacles = log_obstacles(res)
+        errors = pose_errors(res)[0]
         model = path_model(res) if path else None
         for k in range(len(res.time)):
             ns = ns_of_time(float(res.time[k]))
-            messages = step_messages(res, k, frames, obstacles)
+            messages = step_messages(res, k, frames, obstacles, errors=errors)
             msg = None if model is None else path_message(res, k, frames, model)
             if msg is not None:
                 messages = (*messages, ("/predicted_path", "nav_msgs/Path", msg))

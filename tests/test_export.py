@@ -19,7 +19,10 @@ from auvctl.log import read_log
 from auvctl.ros import frames as fr
 
 SHORT = ["--set", "simulation.duration=5"]  # 50 steps
-STEP_TOPICS = ("/clock", "/odometry", "/tf", "/reference", "/reachable", "/wrench")
+STEP_TOPICS = ("/clock", "/odometry", "/tf", "/reference", "/reachable", "/wrench", "/error",
+               "/diagnostics")
+#: a made-up rejected solve in the log (row, QP, status, fallback, reason): a WARN status
+MADE_UP = (7, "mpc", 1, 2, "made-up: inaccurate answer rejected")
 
 
 @pytest.fixture(scope="module")
@@ -33,6 +36,10 @@ def log(tmp_path_factory) -> Path:
         for group, offset in (("measurement", 0.01), ("estimate", -0.02)):
             for name in ("eta", "nu"):
                 f[f"{group}/{name}"] = f[f"state/{name}"][()] + offset
+        k, qp, status, fallback, reason = MADE_UP
+        f[f"solver/{qp}/status"][k] = status
+        f[f"solver/{qp}/fallback"][k] = fallback
+        f[f"solver/{qp}/message"][k] = reason
     return path
 
 
@@ -265,6 +272,57 @@ def test_obstacles_are_markers_where_they_are_at_each_step(tmp_path):
             ned = c[:2] + t * v[:2]  # north, east of the centre (or axis)
             np.testing.assert_allclose(_xyz(mk.pose.position)[:2], ned[::-1], rtol=0,
                                        atol=1e-12)  # ENU: east, north
+
+
+def test_diagnostics_are_the_solver_records_of_each_step(log, exported):
+    res = read_log(log)
+    msgs, _, _ = exported["ned"]
+    assert [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in msgs["/diagnostics"]] \
+        == [round(t * 1e9) for t in res.time]
+    warned = []
+    for k, m in enumerate(msgs["/diagnostics"]):
+        assert m.header.frame_id == "map_ned"
+        assert [s.name for s in m.status] == [f"auvctl_controller/{qp}" for qp in res.solver]
+        for s, (qp, d) in zip(m.status, res.solver.items(), strict=True):
+            v = {kv.key: kv.value for kv in s.values}
+            status, fallback = int(d["status"][k]), int(d["fallback"][k])
+            assert (int(v["status"]), int(v["fallback"]), int(v["iterations"])) \
+                == (status, fallback, int(d["iterations"][k]))
+            assert float(v["time"]) == d["time"][k] and v["reason"] == d["message"][k]
+            # OK (0) for an optimal or skipped solve without fallback, else WARN (1)
+            assert s.level == (0 if status in (0, 4) and fallback == 0 else 1)
+            if s.level:
+                warned.append((k, qp, s.message))
+    k, qp, *_ = MADE_UP
+    assert (k, qp, "inaccurate, fallback shifted_plan") in warned
+
+
+def test_diagnostics_are_the_controller_nodes_statuses(log, exported):
+    """The same strings as the node's messages (`auvctl.ros.wire.solve_status`)."""
+    pytest.importorskip("diagnostic_msgs", reason="needs the [ros] extra")
+    from auvctl.ros import wire
+
+    res = read_log(log)
+    msgs, _, _ = exported["enu"]
+    for k in (0, MADE_UP[0]):
+        records = export.solve_records(res, k)
+        for s, (qp, rec) in zip(msgs["/diagnostics"][k].status, records.items(), strict=True):
+            node = wire.solve_status(qp, rec)
+            assert (bytes([s.level]), s.name, s.message, s.hardware_id) \
+                == (node.level, node.name, node.message, node.hardware_id)
+            assert [(kv.key, kv.value) for kv in s.values] \
+                == [(kv.key, kv.value) for kv in node.values]
+
+
+def test_error_is_eta_minus_the_reference_whatever_the_frames(log, exported):
+    res = read_log(log)
+    e = res.eta - res.desired
+    e[:, 3:] = (e[:, 3:] + np.pi) % (2 * np.pi) - np.pi
+    for frames in fr.FRAMES:
+        msgs, _, _ = exported[frames]
+        np.testing.assert_allclose([m.data for m in msgs["/error"]], e, rtol=0, atol=1e-12)
+        assert {(d.label, d.size, d.stride) for m in msgs["/error"] for d in m.layout.dim} \
+            == {(export.ERROR_LABEL, 6, 6)}
 
 
 def test_a_plan_that_is_not_finite_has_no_path(log):
