@@ -9,10 +9,10 @@ as geometry_msgs/PoseStamped, ``/wrench`` (``tau``) as geometry_msgs/WrenchStamp
 thruster commands, when the log has them) as std_msgs/Float64MultiArray, ``/diagnostics``
 (each QP's outcome, as the controller node reports it) as diagnostic_msgs/DiagnosticArray,
 ``/error`` (``eta - y^d``) as std_msgs/Float64MultiArray, ``/obstacles`` (the run's
-obstacles at ``t_k``, when it has some) as visualization_msgs/MarkerArray and
-``/predicted_path`` as nav_msgs/Path (the positions the plan of each step predicts, as the
-controller node computes them). Frames and frame ids are those of the nodes
-(`auvctl.ros.frames`): NED/FRD or REP-103's ENU/FLU.
+obstacles at ``t_k``, when it has some) and ``/obstacles/inflated`` (once) as
+visualization_msgs/MarkerArray and ``/predicted_path`` as nav_msgs/Path (the positions
+the plan of each step predicts, as the controller node computes them). Frames and frame
+ids are those of the nodes (`auvctl.ros.frames`): NED/FRD or REP-103's ENU/FLU.
 
 The messages are built as dicts (`step_messages`, `path_message`: a live stream reuses
 them), CDR-encoded by ``mcap_ros2`` from the ROS 2 ``.msg`` definitions below
@@ -243,11 +243,18 @@ def diagnostics(records: dict[str, SolveRecord], ns: int, frames: fr.Frames,
     return {"header": _header(ns, FRAME_IDS[frames][0]), "status": statuses}
 
 
-#: Marker's ``type`` of each obstacle shape, and its ``action`` ADD
+#: Marker's ``type`` of each obstacle shape, and its ``action``s ADD and DELETEALL
 MARKER_TYPES = {"sphere": 2, "cylinder": 3}
 MARKER_ADD = 0
+MARKER_DELETEALL = 3
 #: the obstacles' colour, as `auvctl.ros.markers.marker_of_obstacle`'s default (grey)
 OBSTACLE_COLOR = {"r": 0.5, "g": 0.5, "b": 0.5, "a": 1.0}
+#: the inflated obstacles' colour (orange, translucent), namespace prefix and the height
+#: (m) of a cylinder of every depth: `auvctl.ros.markers`' ``INFLATED_COLOR``,
+#: ``INFLATED_NS`` and ``UNBOUNDED_HEIGHT`` (that module needs the message packages)
+INFLATED_COLOR = {"r": 1.0, "g": 0.5, "b": 0.0, "a": 0.4}
+INFLATED_NS = "inflated/"
+UNBOUNDED_HEIGHT = 1000.0
 
 
 def log_obstacles(res: SimulationResult) -> list[Obstacle]:
@@ -259,6 +266,22 @@ def log_obstacles(res: SimulationResult) -> list[Obstacle]:
     return obstacles_from([ObstacleSettings(**o) for o in table["obstacles"]])
 
 
+def _marker(header: dict[str, Any], key: tuple[str, int], mtype: int, action: int,
+            position: Array, scale: Array, color: dict[str, float]) -> dict[str, Any]:
+    """visualization_msgs/Marker named ``key = (ns, id)``, every other field at its
+    default (identity orientation, no lifetime, points, texture or mesh)."""
+    return {
+        "header": header, "ns": key[0], "id": key[1], "type": mtype, "action": action,
+        "pose": {"position": _xyz(position), "orientation": _quat([0.0, 0.0, 0.0, 1.0])},
+        "scale": _xyz(scale), "color": color,
+        "lifetime": {"sec": 0, "nanosec": 0}, "frame_locked": False, "points": [],
+        "colors": [], "texture_resource": "",
+        "texture": {"header": _header(0, ""), "format": "", "data": b""},
+        "uv_coordinates": [], "text": "", "mesh_resource": "",
+        "mesh_file": {"filename": "", "data": b""}, "mesh_use_embedded_materials": False,
+    }
+
+
 def obstacle_markers(obstacles: list[Obstacle], t: float, ns: int,
                      frames: fr.Frames) -> dict[str, Any]:
     """visualization_msgs/MarkerArray of the obstacles at ``t`` s, one ADD marker each
@@ -268,17 +291,34 @@ def obstacle_markers(obstacles: list[Obstacle], t: float, ns: int,
     out = []
     for i, o in enumerate(obstacles):
         p, scale = solid_of_obstacle(o, t, frames)
-        out.append({
-            "header": header, "ns": "scenario", "id": i, "type": MARKER_TYPES[o.shape],
-            "action": MARKER_ADD,
-            "pose": {"position": _xyz(p), "orientation": _quat([0.0, 0.0, 0.0, 1.0])},
-            "scale": _xyz(scale), "color": OBSTACLE_COLOR,
-            "lifetime": {"sec": 0, "nanosec": 0}, "frame_locked": False, "points": [],
-            "colors": [], "texture_resource": "",
-            "texture": {"header": _header(0, ""), "format": "", "data": b""},
-            "uv_coordinates": [], "text": "", "mesh_resource": "",
-            "mesh_file": {"filename": "", "data": b""}, "mesh_use_embedded_materials": False,
-        })
+        out.append(_marker(header, ("scenario", i), MARKER_TYPES[o.shape], MARKER_ADD, p,
+                           scale, OBSTACLE_COLOR))
+    return {"markers": out}
+
+
+def inflated_markers(res: SimulationResult, obstacles: list[Obstacle],
+                     frames: fr.Frames) -> dict[str, Any]:
+    """visualization_msgs/MarkerArray ``/obstacles/inflated`` of a run with obstacles, as
+    the controller node publishes it (its ``_publish_inflated``): a DELETEALL marker, then
+    each obstacle grown by the log's ``hull_radius + margin`` (radius, and a cylinder's
+    span at both ends; `auvctl.ros.solids.solid_of_obstacle`) where it is at ``t = 0``,
+    stamped 0, named ``("inflated/scenario", i)``, orange and translucent.
+
+    One message at ``t = 0``, not one per step: the node publishes the inflated set
+    latched when it starts and again only when its set of obstacles changes, which a
+    scenario's obstacles never do; so a moving obstacle's inflated marker stays where the
+    obstacle was at the start, on the node's topic as here (``/obstacles`` follows it).
+    """
+    meta = res.metadata["obstacles"]
+    grow = float(meta["hull_radius"] + meta["margin"])
+    world = FRAME_IDS[frames][0]
+    header = _header(0, world)
+    out = [_marker(header, ("", 0), 0, MARKER_DELETEALL, np.zeros(3), np.zeros(3),
+                   {"r": 0.0, "g": 0.0, "b": 0.0, "a": 0.0})]
+    for i, o in enumerate(obstacles):
+        p, scale = solid_of_obstacle(o, 0.0, frames, grow, UNBOUNDED_HEIGHT)
+        out.append(_marker(header, (INFLATED_NS + "scenario", i), MARKER_TYPES[o.shape],
+                           MARKER_ADD, p, scale, INFLATED_COLOR))
     return {"markers": out}
 
 
@@ -376,13 +416,16 @@ def step_messages(res: SimulationResult, k: int, frames: fr.Frames,
     (`path_message`).
 
     With ``obstacles`` (`log_obstacles`) not empty: their markers at ``t_k`` on
-    ``/obstacles``.
+    ``/obstacles``, and at row 0 the inflated ones (`inflated_markers`, published once).
     ``errors``: `auvctl.metrics.pose_errors` ``(res)[0]``, for a caller that asks for many
     rows (computed here for row ``k`` when None).
     """
     t = float(res.time[k])
     ns = ns_of_time(t)
     if obstacles:
+        if k == 0:
+            yield ("/obstacles/inflated", "visualization_msgs/MarkerArray",
+                   inflated_markers(res, obstacles, frames))
         yield ("/obstacles", "visualization_msgs/MarkerArray",
                obstacle_markers(obstacles, t, ns, frames))
     yield "/clock", "rosgraph_msgs/Clock", {"clock": _time(ns)}

@@ -334,3 +334,47 @@ def test_a_plan_that_is_not_finite_has_no_path(log):
                                                               if k != 3]
     m = export.path_message(res, 4, "enu", model)
     assert m["header"]["frame_id"] == "map" and len(m["poses"]) == res.dnu.shape[1]
+
+
+def test_inflated_obstacles_are_the_nodes_markers(tmp_path):
+    """Once, at t = 0, as the controller node publishes them (latched): a DELETEALL, then
+    each obstacle grown by hull_radius + margin, a cylinder of every depth 1000 m tall."""
+    log = tmp_path / "pillars.h5"
+    result = invoke("simulate", "case1_obstacles", "--set", "simulation.duration=0.5", "-q",
+                    "-o", log)
+    assert result.exit_code == 0, result.output
+    result = invoke("export", log, "-o", tmp_path / "pillars.mcap")
+    assert result.exit_code == 0, result.output
+    msgs, times, _ = _read(tmp_path / "pillars.mcap")
+    res = read_log(log)
+    meta = res.metadata["obstacles"]
+    grow = meta["hull_radius"] + meta["margin"]
+    assert grow == 1.4 + 0.3 and times["/obstacles/inflated"] == [0]
+    (m,) = msgs["/obstacles/inflated"]
+    assert (m.markers[0].action, m.markers[0].header.frame_id) == (3, "map_ned")
+    assert [(mk.ns, mk.id) for mk in m.markers[1:]] \
+        == [("inflated/scenario", i) for i in range(len(meta["obstacles"]))]
+    for mk, o in zip(m.markers[1:], meta["obstacles"], strict=True):
+        assert mk.type == {"sphere": 2, "cylinder": 3}[o["shape"]] and mk.action == 0
+        np.testing.assert_allclose(_xyz(mk.scale)[:2], 2 * (o["radius"] + grow), rtol=1e-15)
+        height = 2 * (o["radius"] + grow) if o["shape"] == "sphere" else 1000.0
+        assert mk.scale.z == pytest.approx(height, rel=1e-15)
+        np.testing.assert_array_equal(_xyz(mk.pose.position)[:len(o["center"])], o["center"])
+    obstacles = export.log_obstacles(res)
+    messages = list(export.step_messages(res, 0, "enu", obstacles))
+    pytest.importorskip("visualization_msgs", reason="needs the [ros] extra")
+    from std_msgs.msg import Header
+
+    from auvctl.ros import markers
+
+    _, _, inflated = messages[0]
+    for i, (o, mk) in enumerate(zip(obstacles, inflated["markers"][1:], strict=True)):
+        node = markers.marker_of_obstacle(
+            o, 0.0, "enu", Header(frame_id="map"), (markers.INFLATED_NS + "scenario", i),
+            grow=grow, unbounded_height=markers.UNBOUNDED_HEIGHT, color=markers.INFLATED_COLOR)
+        assert (mk["ns"], mk["id"], mk["type"]) == (node.ns, node.id, node.type)
+        assert list(mk["scale"].values()) == [node.scale.x, node.scale.y, node.scale.z]
+        assert list(mk["pose"]["position"].values()) \
+            == [node.pose.position.x, node.pose.position.y, node.pose.position.z]
+        assert list(mk["color"].values()) \
+            == pytest.approx([node.color.r, node.color.g, node.color.b, node.color.a])
