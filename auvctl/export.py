@@ -15,15 +15,17 @@ the plan of each step predicts, as the controller node computes them). Frames an
 ids are those of the nodes (`auvctl.ros.frames`): NED/FRD or REP-103's ENU/FLU.
 
 The messages are built as dicts (`step_messages`, `path_message`: a live stream reuses
-them), CDR-encoded by ``mcap_ros2`` from the ROS 2 ``.msg`` definitions below
-(`MSG_DEFINITIONS`) and written in time order, in zstd-compressed chunks. The scenario
-text and the log's root attributes are the MCAP metadata records ``scenario`` and
-``auvctl_log``.
+them), CDR-encoded (`encode_cdr`) per the ROS 2 ``.msg`` definitions below
+(`MSG_DEFINITIONS`, which the file carries) and written in time order, in zstd-compressed
+chunks. The scenario text and the log's root attributes are the MCAP metadata records
+``scenario`` and ``auvctl_log``.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import functools
+import struct
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -447,15 +449,186 @@ def step_messages(res: SimulationResult, k: int, frames: fr.Frames,
            diagnostics(solve_records(res, k), ns, frames))
 
 
+# -- CDR ------------------------------------------------------------------------------------
+# The messages' bytes as rmw writes them: plain CDR, little endian, after the 4-byte
+# encapsulation header; each number aligned to its size (at most 8) from the end of that
+# header, a string as its uint32 length with the NUL, its UTF-8 bytes and the NUL, a
+# sequence as its uint32 count and its elements. mcap_ros2's encoder writes the same bytes
+# (tests/test_export.py compares them) but interprets the definitions anew for every field
+# of every message, which took more than half of an export's time; here each type's writer
+# is made once, and a type of numbers of one size only (a pose, a time, a colour) is packed
+# in one go.
+
+_CDR_HEADER = b"\x00\x01\x00\x00"
+_AFTER_HEADER = len(_CDR_HEADER)  # alignment is counted from the end of the header
+#: struct codes of the scalar types `_FIELDS` uses
+_SCALARS = {"bool": "?", "byte": "B", "uint8": "B", "int32": "i", "uint32": "I",
+            "float32": "f", "float64": "d"}
+_U32 = struct.Struct("<I")
+
+_Write = Callable[[bytearray, Any], None]
+
+
+def _align(buf: bytearray, size: int) -> None:
+    pad = (_AFTER_HEADER - len(buf)) % size
+    if pad:
+        buf.extend(bytes(pad))
+
+
+def _count(buf: bytearray, n: int) -> None:
+    _align(buf, 4)
+    buf.extend(_U32.pack(n))
+
+
+def _string(buf: bytearray, v: str) -> None:
+    data = v.encode("utf-8")
+    _count(buf, len(data) + 1)
+    buf.extend(data)
+    buf.append(0)
+
+
+def _packer(codes: str) -> _Write:
+    """Numbers of one size (``codes``, struct codes), after one alignment to it."""
+    s = struct.Struct("<" + codes)
+    pack, size = s.pack, struct.calcsize(codes[0])
+
+    def write(buf: bytearray, values: Any) -> None:
+        pad = (_AFTER_HEADER - len(buf)) % size
+        if pad:
+            buf.extend(bytes(pad))
+        buf.extend(pack(*values))
+    return write
+
+
+def _array(base: str, size: int | None) -> _Write:
+    """A field ``base[size]`` (``size`` None: ``base[]``, a sequence)."""
+    if base in _SCALARS:
+        code = _SCALARS[base]
+        item = struct.calcsize(code)
+
+        def write_numbers(buf: bytearray, v: Any) -> None:
+            n = len(v)
+            if size is None:
+                _count(buf, n)
+            elif n != size:
+                raise ValueError(f"{n} values for a {base}[{size}]")
+            if n:
+                _align(buf, item)
+                buf.extend(v if isinstance(v, bytes) else struct.pack(f"<{n}{code}", *v))
+        return write_numbers
+    element = _message(base)
+
+    def write_items(buf: bytearray, v: Any) -> None:
+        if size is None:
+            _count(buf, len(v))
+        elif len(v) != size:
+            raise ValueError(f"{len(v)} items for a {base}[{size}]")
+        for e in v:
+            element(buf, e)
+    return write_items
+
+
+def _field(ftype: str) -> _Write:
+    base, bracket, rest = ftype.partition("[")
+    if bracket:
+        return _array(base, int(rest[:-1]) if rest[:-1] else None)
+    if base == "string":
+        return _string
+    if base in _SCALARS:
+        pack = _packer(_SCALARS[base])
+        return lambda buf, v: pack(buf, (v,))
+    return _message(base)
+
+
+def _fields(datatype: str) -> list[tuple[str, str]]:
+    """``(type, name)`` of each field of ``datatype`` (its constants left out)."""
+    return [(ftype, name) for ftype, name, *_ in
+            (line.split() for line in _FIELDS[datatype].splitlines()) if "=" not in name]
+
+
+def _codes(datatype: str) -> str | None:
+    """The struct codes of ``datatype``'s numbers in order, at any depth, when it holds
+    numbers only, all of one size (then it has no padding inside); None otherwise."""
+    codes = ""
+    for ftype, _ in _fields(datatype):
+        sub = _SCALARS.get(ftype) or (_codes(ftype) if ftype in _FIELDS else None)
+        if sub is None:
+            return None
+        codes += sub
+    return codes if len({struct.calcsize(c) for c in codes}) == 1 else None
+
+
+@functools.cache
+def _numbers(datatype: str) -> Callable[[dict[str, Any]], list[Any]]:
+    """A message's numbers in the order of `_codes`."""
+    parts = [(name, None if ftype in _SCALARS else _numbers(ftype))
+             for ftype, name in _fields(datatype)]
+
+    def numbers(msg: dict[str, Any]) -> list[Any]:
+        out: list[Any] = []
+        for name, sub in parts:
+            if sub is None:
+                out.append(msg[name])
+            else:
+                out.extend(sub(msg[name]))
+        return out
+    return numbers
+
+
+@functools.cache
+def _message(datatype: str) -> _Write:
+    codes = _codes(datatype)
+    if codes is not None:
+        pack, numbers = _packer(codes), _numbers(datatype)
+        return lambda buf, msg: pack(buf, numbers(msg))
+    fields = [(name, _field(ftype)) for ftype, name in _fields(datatype)]
+
+    def write(buf: bytearray, msg: dict[str, Any]) -> None:
+        for name, w in fields:
+            w(buf, msg[name])
+    return write
+
+
+def encode_cdr(datatype: str, msg: dict[str, Any]) -> bytes:
+    """The CDR bytes of ``msg`` (a dict of every field of ``datatype``, a type of
+    `_FIELDS`; ``bytes`` or a list of ints for a ``uint8[]``), as a ROS 2 publisher
+    serialises it.
+
+    Raises
+    ------
+    KeyError
+        A field is missing.
+    ValueError
+        A fixed-size array of another length.
+    """
+    buf = bytearray(_CDR_HEADER)
+    _message(datatype)(buf, msg)
+    return bytes(buf)
+
+#: bytes of messages per chunk, before compression. 4 MiB and 32 MiB chunks made Case 1's
+#: file no smaller (the predicted path's numbers do not compress, whatever the window);
+#: a reader loads a chunk whole, so the smaller one seeks faster
+CHUNK_SIZE = 1024 * 1024
+
+
 def _write_mcap(out: Path, res: SimulationResult, attrs: dict[str, str],
                 frames: fr.Frames, path: bool) -> None:
-    """The messages of each row in turn (the row's path last), in time order."""
+    """The messages of each row in turn (the row's path last), in time order, in chunks of
+    `CHUNK_SIZE` compressed by zstd at level 3, the one mcap's writer uses and does not let
+    one set (Case 1's file: 3.5 % smaller at level 9, 5.6 % at level 19 for nearly three
+    times the export's time)."""
+    from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
     from mcap.writer import CompressionType
-    from mcap_ros2.writer import Writer
+    from mcap.writer import Writer as McapWriter
+
+    from auvctl import __version__
 
     with open(out, "wb") as fh:
-        w = Writer(fh, compression=CompressionType.ZSTD)
-        schemas = {t: w.register_msgdef(t, MSG_DEFINITIONS[t]) for t in CHANNEL_TYPES}
+        w = McapWriter(fh, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
+        w.start(profile=Profile.ROS2, library=f"auvctl {__version__}")
+        schemas = {t: w.register_schema(t, SchemaEncoding.ROS2, MSG_DEFINITIONS[t].encode())
+                   for t in CHANNEL_TYPES}
+        channels: dict[str, int] = {}
         w.add_metadata("scenario", {"text": res.metadata["scenario"]})
         w.add_metadata("auvctl_log", attrs)
         obstacles = log_obstacles(res)
@@ -468,8 +641,11 @@ def _write_mcap(out: Path, res: SimulationResult, attrs: dict[str, str],
             if msg is not None:
                 messages = (*messages, ("/predicted_path", "nav_msgs/Path", msg))
             for topic, datatype, m in messages:
-                w.write_message(topic, schemas[datatype], m, log_time=ns, publish_time=ns,
-                                sequence=k)
+                if topic not in channels:
+                    channels[topic] = w.register_channel(topic, MessageEncoding.CDR,
+                                                         schemas[datatype])
+                w.add_message(channels[topic], log_time=ns, data=encode_cdr(datatype, m),
+                              publish_time=ns, sequence=k)
         w.finish()
 
 

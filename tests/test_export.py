@@ -336,9 +336,28 @@ def test_a_plan_that_is_not_finite_has_no_path(log):
     assert m["header"]["frame_id"] == "map" and len(m["poses"]) == res.dnu.shape[1]
 
 
+def test_the_cdr_bytes_are_mcap_ros2s(log):
+    """`export.encode_cdr` writes what mcap_ros2's own encoder writes, for every message
+    type of a step (obstacles: `test_inflated_obstacles_are_the_nodes_markers`)."""
+    from mcap_ros2._dynamic import serialize_dynamic
+
+    res = read_log(log)
+    model = export.path_model(res)
+    for k in (0, MADE_UP[0]):
+        for frames in fr.FRAMES:
+            messages = [*export.step_messages(res, k, frames),
+                        ("/predicted_path", "nav_msgs/Path",
+                         export.path_message(res, k, frames, model))]
+            for topic, datatype, m in messages:
+                encode = serialize_dynamic(datatype, export.MSG_DEFINITIONS[datatype])[datatype]
+                assert export.encode_cdr(datatype, m) == encode(m), topic
+
+
 def test_inflated_obstacles_are_the_nodes_markers(tmp_path):
     """Once, at t = 0, as the controller node publishes them (latched): a DELETEALL, then
     each obstacle grown by hull_radius + margin, a cylinder of every depth 1000 m tall."""
+    from mcap_ros2._dynamic import serialize_dynamic
+
     log = tmp_path / "pillars.h5"
     result = invoke("simulate", "case1_obstacles", "--set", "simulation.duration=0.5", "-q",
                     "-o", log)
@@ -362,6 +381,9 @@ def test_inflated_obstacles_are_the_nodes_markers(tmp_path):
         np.testing.assert_array_equal(_xyz(mk.pose.position)[:len(o["center"])], o["center"])
     obstacles = export.log_obstacles(res)
     messages = list(export.step_messages(res, 0, "enu", obstacles))
+    for topic, datatype, msg in messages:
+        encode = serialize_dynamic(datatype, export.MSG_DEFINITIONS[datatype])[datatype]
+        assert export.encode_cdr(datatype, msg) == encode(msg), topic
     pytest.importorskip("visualization_msgs", reason="needs the [ros] extra")
     from std_msgs.msg import Header
 
