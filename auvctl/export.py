@@ -146,12 +146,20 @@ def _time(ns: int) -> dict[str, int]:
     return {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000}
 
 
+def _floats(v: Array) -> list[float]:
+    # tolist: Python floats of the same values, in one call (indexing an array entry by
+    # entry took a third of a pose's time)
+    return v.tolist() if isinstance(v, np.ndarray) else [float(e) for e in v]
+
+
 def _xyz(v: Array) -> dict[str, float]:
-    return {"x": float(v[0]), "y": float(v[1]), "z": float(v[2])}
+    x, y, z = _floats(v)
+    return {"x": x, "y": y, "z": z}
 
 
 def _quat(q: Array) -> dict[str, float]:
-    return {"x": float(q[0]), "y": float(q[1]), "z": float(q[2]), "w": float(q[3])}
+    x, y, z, w = _floats(q)
+    return {"x": x, "y": y, "z": z, "w": w}
 
 
 def _pose(eta: Array, frames: fr.Frames) -> dict[str, Any]:
@@ -391,9 +399,9 @@ def path_message(res: SimulationResult, k: int, frames: fr.Frames,
     ys = predicted_row(res, k, model)
     if ys is None:
         return None
-    ns = ns_of_time(float(res.time[k]))
-    return {"header": _header(ns, FRAME_IDS[frames][0]),
-            "poses": [pose_stamped(y, ns, frames) for y in ys]}
+    header = _header(ns_of_time(float(res.time[k])), FRAME_IDS[frames][0])
+    return {"header": header, "poses": [{"header": header, "pose": _pose(y, frames)}
+                                        for y in ys]}
 
 
 def _text(v: Any) -> str:
@@ -480,11 +488,17 @@ def _count(buf: bytearray, n: int) -> None:
     buf.extend(_U32.pack(n))
 
 
-def _string(buf: bytearray, v: str) -> None:
+@functools.lru_cache(maxsize=1024)
+def _string_bytes(v: str) -> bytes:
+    """A string's bytes after its alignment: the uint32 length, UTF-8, NUL (the frame ids,
+    names and keys recur in every message)."""
     data = v.encode("utf-8")
-    _count(buf, len(data) + 1)
-    buf.extend(data)
-    buf.append(0)
+    return _U32.pack(len(data) + 1) + data + b"\0"
+
+
+def _string(buf: bytearray, v: str) -> None:
+    _align(buf, 4)
+    buf.extend(_string_bytes(v))
 
 
 def _packer(codes: str) -> _Write:
