@@ -59,6 +59,19 @@ def _read(path: Path) -> tuple[dict[str, list], dict[str, list[int]], dict[str, 
     return msgs, times, meta
 
 
+def _run(folder: Path, scenario: str, duration: float, *export_args: str):
+    """Simulate ``scenario`` for ``duration`` s and export it: the log's result and the
+    file's messages and log times per topic (`_read`)."""
+    log = folder / f"{scenario}.h5"
+    result = invoke("simulate", scenario, "--set", f"simulation.duration={duration}", "-q",
+                    "-o", log)
+    assert result.exit_code == 0, result.output
+    result = invoke("export", log, "-o", folder / f"{scenario}.mcap", *export_args)
+    assert result.exit_code == 0, result.output
+    msgs, times, _ = _read(folder / f"{scenario}.mcap")
+    return read_log(log), msgs, times
+
+
 @pytest.fixture(scope="module")
 def exported(log, tmp_path_factory) -> dict[str, tuple]:
     out = {}
@@ -227,14 +240,7 @@ def test_an_unwritable_output_is_one_message_and_no_file(log, tmp_path):
 
 
 def test_thruster_commands_are_on_thrust(tmp_path):
-    log = tmp_path / "rov.h5"
-    result = invoke("simulate", "bluerov2_station", "--set", "simulation.duration=2", "-q",
-                    "-o", log)
-    assert result.exit_code == 0, result.output
-    result = invoke("export", log, "-o", tmp_path / "rov.mcap")
-    assert result.exit_code == 0, result.output
-    msgs, _, _ = _read(tmp_path / "rov.mcap")
-    res = read_log(log)
+    res, msgs, _ = _run(tmp_path, "bluerov2_station", 2)
     assert res.thrust is not None
     np.testing.assert_array_equal([m.data for m in msgs["/thrust"]], res.thrust)
     m = res.thrust.shape[1]
@@ -250,14 +256,7 @@ def test_help_has_examples():
 
 
 def test_obstacles_are_markers_where_they_are_at_each_step(tmp_path):
-    log = tmp_path / "moving.h5"
-    result = invoke("simulate", "case2_moving", "--set", "simulation.duration=2", "-q",
-                    "-o", log)
-    assert result.exit_code == 0, result.output
-    result = invoke("export", log, "-o", tmp_path / "moving.mcap", "--frames", "enu")
-    assert result.exit_code == 0, result.output
-    msgs, _, _ = _read(tmp_path / "moving.mcap")
-    res = read_log(log)
+    res, msgs, _ = _run(tmp_path, "case2_moving", 2, "--frames", "enu")
     table = res.metadata["obstacles"]["obstacles"]
     assert len(msgs["/obstacles"]) == len(res.time)
     for t, m in zip(res.time, msgs["/obstacles"], strict=True):
@@ -358,14 +357,7 @@ def test_inflated_obstacles_are_the_nodes_markers(tmp_path):
     each obstacle grown by hull_radius + margin, a cylinder of every depth 1000 m tall."""
     from mcap_ros2._dynamic import serialize_dynamic
 
-    log = tmp_path / "pillars.h5"
-    result = invoke("simulate", "case1_obstacles", "--set", "simulation.duration=0.5", "-q",
-                    "-o", log)
-    assert result.exit_code == 0, result.output
-    result = invoke("export", log, "-o", tmp_path / "pillars.mcap")
-    assert result.exit_code == 0, result.output
-    msgs, times, _ = _read(tmp_path / "pillars.mcap")
-    res = read_log(log)
+    res, msgs, times = _run(tmp_path, "case1_obstacles", 0.5)
     meta = res.metadata["obstacles"]
     grow = meta["hull_radius"] + meta["margin"]
     assert grow == 1.4 + 0.3 and times["/obstacles/inflated"] == [0]
