@@ -14,11 +14,15 @@ from cli_helpers import invoke, no_traceback
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
+from auvctl import export
 from auvctl.log import read_log
 from auvctl.ros import frames as fr
 
 SHORT = ["--set", "simulation.duration=5"]  # 50 steps
-STEP_TOPICS = ("/clock", "/odometry", "/tf", "/reference", "/reachable", "/wrench")
+STEP_TOPICS = ("/clock", "/odometry", "/tf", "/reference", "/reachable", "/wrench", "/error",
+               "/diagnostics")
+#: a made-up rejected solve in the log (row, QP, status, fallback, reason): a WARN status
+MADE_UP = (7, "mpc", 1, 2, "made-up: inaccurate answer rejected")
 
 
 @pytest.fixture(scope="module")
@@ -32,6 +36,10 @@ def log(tmp_path_factory) -> Path:
         for group, offset in (("measurement", 0.01), ("estimate", -0.02)):
             for name in ("eta", "nu"):
                 f[f"{group}/{name}"] = f[f"state/{name}"][()] + offset
+        k, qp, status, fallback, reason = MADE_UP
+        f[f"solver/{qp}/status"][k] = status
+        f[f"solver/{qp}/fallback"][k] = fallback
+        f[f"solver/{qp}/message"][k] = reason
     return path
 
 
@@ -49,6 +57,19 @@ def _read(path: Path) -> tuple[dict[str, list], dict[str, list[int]], dict[str, 
     assert summary is not None and summary.chunk_indexes
     assert {c.compression for c in summary.chunk_indexes} == {"zstd"}
     return msgs, times, meta
+
+
+def _run(folder: Path, scenario: str, duration: float, *export_args: str):
+    """Simulate ``scenario`` for ``duration`` s and export it: the log's result and the
+    file's messages and log times per topic (`_read`)."""
+    log = folder / f"{scenario}.h5"
+    result = invoke("simulate", scenario, "--set", f"simulation.duration={duration}", "-q",
+                    "-o", log)
+    assert result.exit_code == 0, result.output
+    result = invoke("export", log, "-o", folder / f"{scenario}.mcap", *export_args)
+    assert result.exit_code == 0, result.output
+    msgs, times, _ = _read(folder / f"{scenario}.mcap")
+    return read_log(log), msgs, times
 
 
 @pytest.fixture(scope="module")
@@ -219,14 +240,7 @@ def test_an_unwritable_output_is_one_message_and_no_file(log, tmp_path):
 
 
 def test_thruster_commands_are_on_thrust(tmp_path):
-    log = tmp_path / "rov.h5"
-    result = invoke("simulate", "bluerov2_station", "--set", "simulation.duration=2", "-q",
-                    "-o", log)
-    assert result.exit_code == 0, result.output
-    result = invoke("export", log, "-o", tmp_path / "rov.mcap")
-    assert result.exit_code == 0, result.output
-    msgs, _, _ = _read(tmp_path / "rov.mcap")
-    res = read_log(log)
+    res, msgs, _ = _run(tmp_path, "bluerov2_station", 2)
     assert res.thrust is not None
     np.testing.assert_array_equal([m.data for m in msgs["/thrust"]], res.thrust)
     m = res.thrust.shape[1]
@@ -242,14 +256,7 @@ def test_help_has_examples():
 
 
 def test_obstacles_are_markers_where_they_are_at_each_step(tmp_path):
-    log = tmp_path / "moving.h5"
-    result = invoke("simulate", "case2_moving", "--set", "simulation.duration=2", "-q",
-                    "-o", log)
-    assert result.exit_code == 0, result.output
-    result = invoke("export", log, "-o", tmp_path / "moving.mcap", "--frames", "enu")
-    assert result.exit_code == 0, result.output
-    msgs, _, _ = _read(tmp_path / "moving.mcap")
-    res = read_log(log)
+    res, msgs, _ = _run(tmp_path, "case2_moving", 2, "--frames", "enu")
     table = res.metadata["obstacles"]["obstacles"]
     assert len(msgs["/obstacles"]) == len(res.time)
     for t, m in zip(res.time, msgs["/obstacles"], strict=True):
@@ -264,3 +271,124 @@ def test_obstacles_are_markers_where_they_are_at_each_step(tmp_path):
             ned = c[:2] + t * v[:2]  # north, east of the centre (or axis)
             np.testing.assert_allclose(_xyz(mk.pose.position)[:2], ned[::-1], rtol=0,
                                        atol=1e-12)  # ENU: east, north
+
+
+def test_diagnostics_are_the_solver_records_of_each_step(log, exported):
+    res = read_log(log)
+    msgs, _, _ = exported["ned"]
+    assert [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in msgs["/diagnostics"]] \
+        == [round(t * 1e9) for t in res.time]
+    warned = []
+    for k, m in enumerate(msgs["/diagnostics"]):
+        assert m.header.frame_id == "map_ned"
+        assert [s.name for s in m.status] == [f"auvctl_controller/{qp}" for qp in res.solver]
+        for s, (qp, d) in zip(m.status, res.solver.items(), strict=True):
+            v = {kv.key: kv.value for kv in s.values}
+            status, fallback = int(d["status"][k]), int(d["fallback"][k])
+            assert (int(v["status"]), int(v["fallback"]), int(v["iterations"])) \
+                == (status, fallback, int(d["iterations"][k]))
+            assert float(v["time"]) == d["time"][k] and v["reason"] == d["message"][k]
+            # OK (0) for an optimal or skipped solve without fallback, else WARN (1)
+            assert s.level == (0 if status in (0, 4) and fallback == 0 else 1)
+            if s.level:
+                warned.append((k, qp, s.message))
+    k, qp, *_ = MADE_UP
+    assert (k, qp, "inaccurate, fallback shifted_plan") in warned
+
+
+def test_diagnostics_are_the_controller_nodes_statuses(log, exported):
+    """The same strings as the node's messages (`auvctl.ros.wire.solve_status`)."""
+    pytest.importorskip("diagnostic_msgs", reason="needs the [ros] extra")
+    from auvctl.ros import wire
+
+    res = read_log(log)
+    msgs, _, _ = exported["enu"]
+    for k in (0, MADE_UP[0]):
+        records = export.solve_records(res, k)
+        for s, (qp, rec) in zip(msgs["/diagnostics"][k].status, records.items(), strict=True):
+            node = wire.solve_status(qp, rec)
+            assert (bytes([s.level]), s.name, s.message, s.hardware_id) \
+                == (node.level, node.name, node.message, node.hardware_id)
+            assert [(kv.key, kv.value) for kv in s.values] \
+                == [(kv.key, kv.value) for kv in node.values]
+
+
+def test_error_is_eta_minus_the_reference_whatever_the_frames(log, exported):
+    res = read_log(log)
+    e = res.eta - res.desired
+    e[:, 3:] = (e[:, 3:] + np.pi) % (2 * np.pi) - np.pi
+    for frames in fr.FRAMES:
+        msgs, _, _ = exported[frames]
+        np.testing.assert_allclose([m.data for m in msgs["/error"]], e, rtol=0, atol=1e-12)
+        assert {(d.label, d.size, d.stride) for m in msgs["/error"] for d in m.layout.dim} \
+            == {(export.ERROR_LABEL, 6, 6)}
+
+
+def test_a_plan_that_is_not_finite_has_no_path(log):
+    res = read_log(log)
+    res.dnu[3] = np.nan
+    model = export.path_model(res)
+    assert export.path_message(res, 3, "ned", model) is None
+    assert [k for k, _ in export.predicted_positions(res)] == [k for k in range(len(res.time))
+                                                              if k != 3]
+    m = export.path_message(res, 4, "enu", model)
+    assert m["header"]["frame_id"] == "map" and len(m["poses"]) == res.dnu.shape[1]
+
+
+def test_the_cdr_bytes_are_mcap_ros2s(log):
+    """`export.encode_cdr` writes what mcap_ros2's own encoder writes, for every message
+    type of a step (obstacles: `test_inflated_obstacles_are_the_nodes_markers`)."""
+    from mcap_ros2._dynamic import serialize_dynamic
+
+    res = read_log(log)
+    model = export.path_model(res)
+    for k in (0, MADE_UP[0]):
+        for frames in fr.FRAMES:
+            messages = [*export.step_messages(res, k, frames),
+                        ("/predicted_path", "nav_msgs/Path",
+                         export.path_message(res, k, frames, model))]
+            for topic, datatype, m in messages:
+                encode = serialize_dynamic(datatype, export.MSG_DEFINITIONS[datatype])[datatype]
+                assert export.encode_cdr(datatype, m) == encode(m), topic
+
+
+def test_inflated_obstacles_are_the_nodes_markers(tmp_path):
+    """Once, at t = 0, as the controller node publishes them (latched): a DELETEALL, then
+    each obstacle grown by hull_radius + margin, a cylinder of every depth 1000 m tall."""
+    from mcap_ros2._dynamic import serialize_dynamic
+
+    res, msgs, times = _run(tmp_path, "case1_obstacles", 0.5)
+    meta = res.metadata["obstacles"]
+    grow = meta["hull_radius"] + meta["margin"]
+    assert grow == 1.4 + 0.3 and times["/obstacles/inflated"] == [0]
+    (m,) = msgs["/obstacles/inflated"]
+    assert (m.markers[0].action, m.markers[0].header.frame_id) == (3, "map_ned")
+    assert [(mk.ns, mk.id) for mk in m.markers[1:]] \
+        == [("inflated/scenario", i) for i in range(len(meta["obstacles"]))]
+    for mk, o in zip(m.markers[1:], meta["obstacles"], strict=True):
+        assert mk.type == {"sphere": 2, "cylinder": 3}[o["shape"]] and mk.action == 0
+        np.testing.assert_allclose(_xyz(mk.scale)[:2], 2 * (o["radius"] + grow), rtol=1e-15)
+        height = 2 * (o["radius"] + grow) if o["shape"] == "sphere" else 1000.0
+        assert mk.scale.z == pytest.approx(height, rel=1e-15)
+        np.testing.assert_array_equal(_xyz(mk.pose.position)[:len(o["center"])], o["center"])
+    obstacles = export.log_obstacles(res)
+    messages = list(export.step_messages(res, 0, "enu", obstacles))
+    for topic, datatype, msg in messages:
+        encode = serialize_dynamic(datatype, export.MSG_DEFINITIONS[datatype])[datatype]
+        assert export.encode_cdr(datatype, msg) == encode(msg), topic
+    pytest.importorskip("visualization_msgs", reason="needs the [ros] extra")
+    from std_msgs.msg import Header
+
+    from auvctl.ros import markers
+
+    _, _, inflated = messages[0]
+    for i, (o, mk) in enumerate(zip(obstacles, inflated["markers"][1:], strict=True)):
+        node = markers.marker_of_obstacle(
+            o, 0.0, "enu", Header(frame_id="map"), (markers.INFLATED_NS + "scenario", i),
+            grow=grow, unbounded_height=markers.UNBOUNDED_HEIGHT, color=markers.INFLATED_COLOR)
+        assert (mk["ns"], mk["id"], mk["type"]) == (node.ns, node.id, node.type)
+        assert list(mk["scale"].values()) == [node.scale.x, node.scale.y, node.scale.z]
+        assert list(mk["pose"]["position"].values()) \
+            == [node.pose.position.x, node.pose.position.y, node.pose.position.z]
+        assert list(mk["color"].values()) \
+            == pytest.approx([node.color.r, node.color.g, node.color.b, node.color.a])
