@@ -306,21 +306,26 @@ def obstacle_markers(obstacles: list[Obstacle], t: float, ns: int,
     return {"markers": out}
 
 
-def inflated_markers(res: SimulationResult, obstacles: list[Obstacle],
+def inflation(res: SimulationResult) -> float:
+    """How far the rows keep the body origin off an obstacle's surface, m: the log's
+    ``hull_radius + margin``."""
+    meta = res.metadata["obstacles"]
+    return float(meta["hull_radius"] + meta["margin"])
+
+
+def inflated_markers(obstacles: list[Obstacle], grow: float,
                      frames: fr.Frames) -> dict[str, Any]:
     """visualization_msgs/MarkerArray ``/obstacles/inflated`` of a run with obstacles, as
     the controller node publishes it (its ``_publish_inflated``): a DELETEALL marker, then
-    each obstacle grown by the log's ``hull_radius + margin`` (radius, and a cylinder's
-    span at both ends; `auvctl.ros.solids.solid_of_obstacle`) where it is at ``t = 0``,
-    stamped 0, named ``("inflated/scenario", i)``, orange and translucent.
+    each obstacle grown by ``grow`` m (`inflation`; radius, and a cylinder's span at both
+    ends; `auvctl.ros.solids.solid_of_obstacle`) where it is at ``t = 0``, stamped 0,
+    named ``("inflated/scenario", i)``, orange and translucent.
 
     One message at ``t = 0``, not one per step: the node publishes the inflated set
     latched when it starts and again only when its set of obstacles changes, which a
     scenario's obstacles never do; so a moving obstacle's inflated marker stays where the
     obstacle was at the start, on the node's topic as here (``/obstacles`` follows it).
     """
-    meta = res.metadata["obstacles"]
-    grow = float(meta["hull_radius"] + meta["margin"])
     world = FRAME_IDS[frames][0]
     header = _header(0, world)
     out = [_marker(header, ("", 0), 0, MARKER_DELETEALL, np.zeros(3), np.zeros(3),
@@ -420,7 +425,7 @@ def root_attributes(path: str | Path) -> dict[str, str]:
 
 def step_messages(res: SimulationResult, k: int, frames: fr.Frames,
                   obstacles: list[Obstacle] | None = None, *,
-                  errors: Array | None = None,
+                  errors: Array | None = None, grow: float | None = None,
                   ) -> Iterator[tuple[str, str, dict[str, Any]]]:
     """``(topic, pkg/Type, message)`` of every message of row ``k`` but the path
     (`path_message`).
@@ -428,14 +433,17 @@ def step_messages(res: SimulationResult, k: int, frames: fr.Frames,
     With ``obstacles`` (`log_obstacles`) not empty: their markers at ``t_k`` on
     ``/obstacles``, and at row 0 the inflated ones (`inflated_markers`, published once).
     ``errors``: `auvctl.metrics.pose_errors` ``(res)[0]``, for a caller that asks for many
-    rows (computed here for row ``k`` when None).
+    rows (row ``k``'s computed here when None, as the live view asks while the later rows
+    are still empty). ``grow``: the inflation, m (default: the log's, `inflation`; a run
+    still going has no metadata yet).
     """
     t = float(res.time[k])
     ns = ns_of_time(t)
     if obstacles:
         if k == 0:
             yield ("/obstacles/inflated", "visualization_msgs/MarkerArray",
-                   inflated_markers(res, obstacles, frames))
+                   inflated_markers(obstacles, inflation(res) if grow is None else grow,
+                                    frames))
         yield ("/obstacles", "visualization_msgs/MarkerArray",
                obstacle_markers(obstacles, t, ns, frames))
     yield "/clock", "rosgraph_msgs/Clock", {"clock": _time(ns)}
@@ -451,7 +459,7 @@ def step_messages(res: SimulationResult, k: int, frames: fr.Frames,
     yield "/wrench", "geometry_msgs/WrenchStamped", wrench_stamped(res.tau[k], ns, frames)
     if res.thrust is not None:
         yield "/thrust", "std_msgs/Float64MultiArray", thrust(res.thrust[k])
-    e = (errors if errors is not None else pose_errors(res)[0])[k]
+    e = errors[k] if errors is not None else pose_errors(res, slice(k, k + 1))[0][0]
     yield "/error", "std_msgs/Float64MultiArray", pose_error(e)
     yield ("/diagnostics", "diagnostic_msgs/DiagnosticArray",
            diagnostics(solve_records(res, k), ns, frames))

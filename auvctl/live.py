@@ -15,13 +15,16 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from auvctl.errors import AuvctlError
-from auvctl.kinematics import Array
 from auvctl.obstacles import Obstacle
 from auvctl.ros import frames as fr
 from auvctl.simulator import SimulationResult
+
+if TYPE_CHECKING:
+    from auvctl.export import PathModel
+    from auvctl.scenario import Scenario
 
 #: how the rows are sent: ``real`` at the pace of the simulated time (row ``k`` at
 #: ``k Ts`` s of wall time after the first), ``fast`` as fast as the run goes
@@ -30,6 +33,9 @@ PACES: tuple[str, ...] = ("real", "fast")
 
 #: the default port of a Foxglove WebSocket server
 DEFAULT_PORT = 8765
+#: topics sent once (at row 0) that a client subscribing later gets too, as a latched ROS
+#: topic's late subscriber does
+LATCHED = ("/obstacles/inflated",)
 
 
 #: a client subscribes to its channels in one burst: ``wait`` goes on once none has
@@ -44,6 +50,7 @@ class _Subscriptions:
     def __init__(self) -> None:
         self.count = 0
         self.last = 0.0
+        self.new: set[str] = set()  # topics subscribed to since `take_new`
         self._lock = threading.Lock()
         self.first = threading.Event()
 
@@ -51,7 +58,14 @@ class _Subscriptions:
         with self._lock:
             self.count += 1
             self.last = time.monotonic()
+            self.new.add(channel.topic)
         self.first.set()
+
+    def take_new(self) -> set[str]:
+        """The topics subscribed to since the last call."""
+        with self._lock:
+            new, self.new = self.new, set()
+        return new
 
     def wait(self) -> None:
         """Return once a client has subscribed, and its burst of subscriptions is over."""
@@ -71,9 +85,12 @@ class LiveView:
     ----------
     obstacles : list of Obstacle
         The run's obstacles (``/obstacles``; none: no such channel).
-    model : tuple (Vehicle, float), optional
-        The controller's model vehicle and its step ``Ts`` (s), to compute
-        ``/predicted_path`` (None: no such channel).
+    model : PathModel, optional
+        The controller's model vehicle and its step (`auvctl.export.PathModel`), to
+        compute ``/predicted_path`` (None: no such channel).
+    grow : float
+        With obstacles: their inflation ``hull_radius + margin``, m
+        (``/obstacles/inflated``).
     host : str
         Address to bind; 127.0.0.1 keeps the stream on this machine.
     port : int
@@ -94,7 +111,8 @@ class LiveView:
         The server cannot bind ``host:port`` (in use, or not an address of this machine).
     """
 
-    def __init__(self, obstacles: list[Obstacle], model: tuple[Any, float] | None = None, *,
+    def __init__(self, obstacles: list[Obstacle], model: PathModel | None = None,
+                 grow: float = 0.0, *,
                  host: str = "127.0.0.1", port: int = DEFAULT_PORT, frames: fr.Frames = "ned",
                  pace: Pace = "real", wait: bool = False, name: str = "auvctl") -> None:
         import foxglove
@@ -102,7 +120,8 @@ class LiveView:
         if pace not in PACES:
             raise ValueError(f"pace must be one of {PACES}, not {pace!r}")
         self.frames, self.pace, self.wait = frames, pace, wait
-        self.obstacles, self.model = obstacles, model
+        self.obstacles, self.model, self.grow = obstacles, model, grow
+        self._latched: dict[str, tuple[str, dict[str, Any]]] = {}
         self._subs = _Subscriptions()
         self._context = foxglove.Context()
         try:
@@ -114,9 +133,24 @@ class LiveView:
         self.host = host
         self.port: int = self._server.port
         self._channels: dict[str, Any] = {}
-        self._encoders: dict[str, Any] = {}
         self._start: float | None = None
         self.sent = 0
+
+    @classmethod
+    def for_scenario(cls, scenario: Scenario, **options: Any) -> LiveView:
+        """The live view of a run of ``scenario``: its obstacles and their inflation, its
+        model vehicle for the predicted path, named after it; ``options`` as for
+        `LiveView` (host, port, frames, pace, wait)."""
+        from auvctl.export import PathModel
+        from auvctl.obstacles import obstacles_from
+        from auvctl.run import obstacle_metadata
+        from auvctl.vehicle import load_vehicle
+
+        model = PathModel(load_vehicle(scenario.vehicle), scenario.simulation.Ts)
+        meta = obstacle_metadata(scenario, model.vehicle)
+        grow = 0.0 if meta is None else meta["hull_radius"] + meta["margin"]
+        return cls(obstacles_from(scenario.obstacles), model, grow,
+                   name=f"auvctl {scenario.name}", **options)
 
     @property
     def url(self) -> str:
@@ -128,13 +162,10 @@ class LiveView:
         ch = self._channels.get(topic)
         if ch is None:
             import foxglove
-            from mcap_ros2._dynamic import serialize_dynamic
 
             from auvctl.export import MSG_DEFINITIONS
 
             text = MSG_DEFINITIONS[datatype]
-            if datatype not in self._encoders:
-                self._encoders[datatype] = serialize_dynamic(datatype, text)[datatype]
             ch = foxglove.Channel(topic, message_encoding="cdr", context=self._context,
                                   schema=foxglove.Schema(name=datatype, encoding="ros2msg",
                                                          data=text.encode()))
@@ -144,15 +175,17 @@ class LiveView:
     def advertise(self, res: SimulationResult) -> None:
         """Make every channel of the run's rows (from row 0 of ``res``), so that a client
         sees them all before the first message."""
-        for topic, datatype, _msg in self._messages(res, 0):
+        for topic, datatype, msg in self._messages(res, 0):
             self._channel(topic, datatype)
+            if topic in LATCHED:
+                self._latched[topic] = (datatype, msg)
 
     def _messages(self, res: SimulationResult, k: int) -> Any:
-        from auvctl.export import step_messages
+        from auvctl.export import path_message, step_messages
 
-        yield from step_messages(res, k, self.frames, self.obstacles)
+        yield from step_messages(res, k, self.frames, self.obstacles, grow=self.grow)
         if self.model is not None:
-            msg = _path_message(res, k, self.frames, self.model)
+            msg = path_message(res, k, self.frames, self.model)
             if msg is not None:
                 yield "/predicted_path", "nav_msgs/Path", msg
 
@@ -166,12 +199,22 @@ class LiveView:
             from auvctl.export import ns_of_time
 
             ns = ns_of_time(float(res.time[k]))
+            # a latched topic subscribed to after row 0 gets its message again
+            late = self._subs.take_new() & self._latched.keys()
+            for topic in late if k else ():
+                self._send(topic, *self._latched[topic], ns)
             for topic, datatype, msg in self._messages(res, k):
-                ch = self._channel(topic, datatype)
-                if ch.has_sinks():
-                    ch.log(self._encoders[datatype](msg), log_time=ns)
-                    self.sent += 1
+                self._send(topic, datatype, msg, ns)
         self._pace(float(res.time[k]))
+
+    def _send(self, topic: str, datatype: str, msg: dict[str, Any], ns: int) -> None:
+        """``msg`` on ``topic`` at ``ns`` (log time), if a client is subscribed to it."""
+        from auvctl.export import encode_cdr
+
+        ch = self._channel(topic, datatype)
+        if ch.has_sinks():
+            ch.log(encode_cdr(datatype, msg), log_time=ns)
+            self.sent += 1
 
     def _pace(self, t: float) -> None:
         """Hold row ``k`` until ``t_k`` s of wall time after row 0 (``pace="real"``)."""
@@ -192,36 +235,6 @@ class LiveView:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def _path_message(res: SimulationResult, k: int, frames: fr.Frames,
-                  model: tuple[Any, float]) -> dict[str, Any] | None:
-    import numpy as np
-
-    from auvctl.controller.lpv import lpv_model, predicted_outputs
-    from auvctl.export import FRAME_IDS, _header, ns_of_time, pose_stamped
-
-    dnu = res.dnu[k]
-    if not np.all(np.isfinite(dnu)):
-        return None
-    x = row_state(res, k)
-    x_prev = row_state(res, k - 1) if k > 0 else x
-    ys = predicted_outputs(lpv_model(model[0], x, model[1]), x, x_prev, dnu)
-    ns = ns_of_time(float(res.time[k]))
-    return {"header": _header(ns, FRAME_IDS[frames][0]),
-            "poses": [pose_stamped(y, ns, frames) for y in ys]}
-
-
-def row_state(res: SimulationResult, k: int) -> Array:
-    """The state the controller got at row ``k`` (12,): the estimate, else the
-    measurement, else the true state."""
-    import numpy as np
-
-    for eta, nu in ((res.estimated_eta, res.estimated_nu),
-                    (res.measured_eta, res.measured_nu), (res.eta, res.nu)):
-        if eta is not None and nu is not None:
-            return np.concatenate((eta[k], nu[k]))
-    raise AssertionError("unreachable: the true state is always there")
 
 
 __all__ = ["DEFAULT_PORT", "PACES", "LiveView", "Pace"]

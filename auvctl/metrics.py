@@ -187,11 +187,13 @@ def _rms(pos: np.ndarray) -> tuple[float, np.ndarray]:
     return float(np.sqrt(np.mean(np.sum(pos**2, axis=1)))), np.sqrt(np.mean(pos**2, axis=0))
 
 
-def pose_errors(result: SimulationResult) -> tuple[np.ndarray, np.ndarray]:
+def pose_errors(result: SimulationResult,
+                rows: slice = slice(None)) -> tuple[np.ndarray, np.ndarray]:
     """``eta - y^d`` (n, 6), m and rad, angles wrapped, and the rows where both are finite
-    (n,) bool."""
-    valid = np.all(np.isfinite(result.eta), axis=1) & np.all(np.isfinite(result.desired), axis=1)
-    err = result.eta - result.desired
+    (n,) bool; of the rows ``rows`` only when given (the live view asks for one)."""
+    eta, desired = result.eta[rows], result.desired[rows]
+    valid = np.all(np.isfinite(eta), axis=1) & np.all(np.isfinite(desired), axis=1)
+    err = eta - desired
     err[:, 3:] = wrap_angle(err[:, 3:])
     return err, valid
 

@@ -196,3 +196,39 @@ def test_with_nobody_connected_nothing_is_sent(tmp_path):
     with LiveView([], None, port=0, pace="fast") as view:
         res = run_scenario(loaded, on_row=view)
     assert res.complete and view.sent == 0 and len(view._channels) >= 6
+
+
+def test_a_run_with_obstacles_streams_them_and_the_inflated_set(tmp_path):
+    """case2_moving, 1 s, watched in this process: the sphere on ``/obstacles`` every row
+    where its constant velocity puts it, and once on ``/obstacles/inflated``, grown by the
+    vehicle's hull radius and the margin."""
+    from auvctl.live import LiveView
+    from auvctl.log import load_scenario_or_log
+    from auvctl.run import run_scenario
+    from auvctl.vehicle import load_vehicle
+
+    loaded = load_scenario_or_log("case2_moving", ["simulation.duration=1",
+                                                   "solver.preset=fast"], None)
+    s = loaded.scenario
+    box: dict = {}
+    with LiveView.for_scenario(s, port=0, pace="fast", wait=True) as view:
+        thread = threading.Thread(target=lambda: box.update(zip(("ch", "got"),
+                                                                 _watch(view.url))))
+        thread.start()
+        res = run_scenario(loaded, on_row=view)
+    thread.join(60)
+    channels, got = box["ch"], box["got"]
+    decode = {t: generate_dynamic(c["schemaName"], c["schema"])[c["schemaName"]]
+              for t, c in channels.items()}
+    o = s.obstacles[0]
+    center, velocity = np.array(o.center), np.array(o.velocity)
+    seen = [decode["/obstacles"](p).markers[0] for _, p in got["/obstacles"]]
+    assert len(seen) == res.n
+    for m, t in zip(seen, res.time, strict=True):
+        p = m.pose.position
+        np.testing.assert_allclose([p.x, p.y, p.z], center + velocity * t, atol=1e-9)
+        assert m.scale.x == pytest.approx(2 * o.radius)
+    (inflated,) = [decode["/obstacles/inflated"](p) for _, p in got["/obstacles/inflated"]]
+    grown = [m for m in inflated.markers if m.action == 0]
+    want = o.radius + load_vehicle(s.vehicle).spec.hull_radius + s.avoidance.margin
+    assert len(grown) == 1 and grown[0].scale.x == pytest.approx(2 * want)

@@ -158,14 +158,10 @@ def _live_view(loaded: Any, port: int | None, pace: str, wait: bool, frames: str
     """The live view of ``loaded``'s run, serving before the run starts (its address
     printed, also when quiet: a client needs it)."""
     from auvctl.live import DEFAULT_PORT, LiveView
-    from auvctl.obstacles import obstacles_from
-    from auvctl.vehicle import load_vehicle
 
     s = loaded.scenario
-    model = (load_vehicle(s.vehicle), s.simulation.Ts)
-    view = LiveView(obstacles_from(s.obstacles), model,
-                    port=DEFAULT_PORT if port is None else port, frames=frames, pace=pace,
-                    wait=wait, name=f"auvctl {s.name}")
+    view = LiveView.for_scenario(s, port=DEFAULT_PORT if port is None else port,
+                                 frames=frames, pace=pace, wait=wait)
     err.print(f"live view on [bold]{view.url}[/] (Foxglove: Open connection, Foxglove "
               f"WebSocket){'; waiting for a client' if wait else ''}", soft_wrap=True)
     return view

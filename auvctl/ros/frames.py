@@ -53,8 +53,10 @@ UNIT_TOLERANCE = 1e-3
 
 def quat_multiply(a: Array, b: Array) -> Array:
     """Hamilton product ``a * b`` of quaternions in ``(x, y, z, w)`` order."""
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
+    # Python floats: the same IEEE arithmetic as numpy's scalars, several times faster
+    # (an ENU export multiplies two quaternions per pose)
+    ax, ay, az, aw = (float(v) for v in a)
+    bx, by, bz, bw = (float(v) for v in b)
     return np.array([
         aw * bx + ax * bw + ay * bz - az * by,
         aw * by - ax * bz + ay * bw + az * bx,
