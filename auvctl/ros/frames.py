@@ -46,23 +46,27 @@ B_BODY = np.diag([1.0, -1.0, -1.0])
 _S = math.sqrt(0.5)
 Q_WORLD = np.array([_S, _S, 0.0, 0.0])
 Q_BODY = np.array([1.0, 0.0, 0.0, 0.0])
+_Q_WORLD, _Q_BODY = tuple(Q_WORLD.tolist()), tuple(Q_BODY.tolist())
 
 #: |(||q|| - 1)| above which a quaternion is rejected as not a rotation
 UNIT_TOLERANCE = 1e-3
 
 
+def _product(a: tuple[float, ...], b: tuple[float, ...]) -> tuple[float, float, float, float]:
+    """`quat_multiply` on Python floats: the same IEEE arithmetic as numpy's scalars,
+    several times faster (an ENU export takes two products per pose)."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return (aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz)
+
+
 def quat_multiply(a: Array, b: Array) -> Array:
     """Hamilton product ``a * b`` of quaternions in ``(x, y, z, w)`` order."""
-    # Python floats: the same IEEE arithmetic as numpy's scalars, several times faster
-    # (an ENU export multiplies two quaternions per pose)
-    ax, ay, az, aw = (float(v) for v in a)
-    bx, by, bz, bw = (float(v) for v in b)
-    return np.array([
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-        aw * bw - ax * bx - ay * by - az * bz,
-    ])
+    return np.array(_product(tuple(np.asarray(a, dtype=float).tolist()),
+                             tuple(np.asarray(b, dtype=float).tolist())))
 
 
 def quat_from_euler(phi: float, theta: float, psi: float) -> Array:
@@ -148,7 +152,7 @@ def orientation_to_wire(angles: Array, frames: Frames) -> Array:
     _check(frames)
     q = quat_from_euler(*np.asarray(angles, dtype=float))
     if frames == "enu":
-        q = quat_multiply(quat_multiply(Q_WORLD, q), Q_BODY)
+        q = np.array(_product(_product(_Q_WORLD, tuple(q.tolist())), _Q_BODY))
     return q
 
 
