@@ -218,8 +218,8 @@ def _short_run_ending(monkeypatch, stop_reason: str, rows: int = 5):
     """Patch run_scenario: a real short run, cut after ``rows`` rows as if it stopped."""
     real = auvctl.run.run_scenario
 
-    def cut(loaded, on_step=None, controller=None):
-        res = real(loaded, on_step, controller)
+    def cut(loaded, on_step=None, controller=None, **options):
+        res = real(loaded, on_step, controller, **options)
         res.truncate(rows)
         res.complete, res.stop_reason = False, stop_reason
         return res

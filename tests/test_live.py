@@ -213,7 +213,7 @@ def test_a_run_with_obstacles_streams_them_and_the_inflated_set(tmp_path):
     box: dict = {}
     with LiveView.for_scenario(s, port=0, pace="fast", wait=True) as view:
         thread = threading.Thread(target=lambda: box.update(zip(("ch", "got"),
-                                                                 _watch(view.url))))
+                                                                 _watch(view.url), strict=True)))
         thread.start()
         res = run_scenario(loaded, on_row=view)
     thread.join(60)

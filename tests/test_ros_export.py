@@ -5,8 +5,8 @@ tests/test_ros.py), a listener in this process keeps the bytes of every message 
 topics both the wire and the export carry; the plant's log is then exported with the same
 ``--frames`` and, topic by topic and stamp by stamp, the two byte strings are decoded by
 the same decoder (mcap_ros2's, from the MCAP file's schema) and compared field by field.
-The plant's log holds no plan, so its export has no predicted path: the wire's is compared
-with the export of ``auvctl simulate`` of the same scenario.
+The controller node sends its plan in its step status, so the plant's log has it and its
+export the predicted path.
 
 DDS discovery stays on this machine: tests/conftest.py has set
 ``ROS_AUTOMATIC_DISCOVERY_RANGE``, ``ROS_LOCALHOST_ONLY`` and the run's own
@@ -21,7 +21,6 @@ import os
 from collections import defaultdict
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 # tests/conftest.py has confined DDS discovery before this module imported rclpy
@@ -34,8 +33,6 @@ from cli_helpers import invoke
 from mcap.reader import make_reader
 from mcap_ros2._dynamic import generate_dynamic
 from test_ros import ros, spin_until, spin_while_running, start, stop  # noqa: F401 (a fixture)
-
-from auvctl.log import read_log
 
 SETS = ["--set", "simulation.duration=10"]  # 101 steps of Case 2 Test 1
 STEPS = 101
@@ -56,19 +53,10 @@ MISSED = 5
 #: reachable orientation in ENU)
 TOLERANCE = {"/clock": 0.0, "/odometry": 0.0, "/wrench": 0.0, "/diagnostics": 0.0,
              "/reference": 1e-15, "/reachable": 1e-15}
-#: the predicted path against the export of ``auvctl simulate`` (m, and quaternion
-#: components): the log stores the plan's increments in float32 (measured: 2.7e-9 in
-#: both frames; the trajectories themselves differ by about 1e-15 m in 10 s)
+#: the predicted path: the controller node computes it from the state it got over the
+#: wire and its plan in float64, the export from the logged state and the plan as the log
+#: stores it, in float32 (m, and quaternion components; measured: 2.7e-9 in both frames)
 PATH_TOLERANCE = 1e-8
-
-
-@pytest.fixture(scope="module")
-def simulated(tmp_path_factory) -> Path:
-    """``auvctl simulate`` of the same 10 s."""
-    log = tmp_path_factory.mktemp("simulate") / "sim.h5"
-    result = invoke("simulate", "case2_test1", *SETS, "-q", "-o", log)
-    assert result.exit_code == 0, result.output
-    return log
 
 
 def record_lock_step(tmp_path: Path, frames: str, log: Path) -> dict[str, list[bytes]]:
@@ -176,22 +164,18 @@ def wire_messages(wire: dict[str, list[bytes]], decoders: dict) -> dict[str, dic
 @pytest.mark.closed_loop
 @pytest.mark.usefixtures("ros")
 @pytest.mark.parametrize("frames", ["enu", "ned"])
-def test_a_lock_step_run_carries_what_its_export_writes(tmp_path, simulated, frames):
+def test_a_lock_step_run_carries_what_its_export_writes(tmp_path, frames):
     """10 s of Case 2 Test 1 in lock-step: on every topic both carry, each stamp's message
     on the wire decodes to the export's of the plant's log, field by field (the
-    diagnostics but the controller node's own step status), and the predicted path to the
-    export of ``auvctl simulate``'s (the plant's log has no plan)."""
+    diagnostics but the controller node's own step status)."""
     from auvctl.ros.controller_node import STEP_STATUS
 
     log = tmp_path / "ros.h5"
     wire = record_lock_step(tmp_path, frames, log)
-    for name in ("ros", "sim"):
-        result = invoke("export", log if name == "ros" else simulated, "-o",
-                        tmp_path / f"{name}.mcap", "--frames", frames)
-        assert result.exit_code == 0, result.output
+    result = invoke("export", log, "-o", tmp_path / "ros.mcap", "--frames", frames)
+    assert result.exit_code == 0, result.output
     bag, decoders = read_bag(tmp_path / "ros.mcap")
-    sim_bag, sim_decoders = read_bag(tmp_path / "sim.mcap")
-    on_wire = wire_messages(wire, sim_decoders)
+    on_wire = wire_messages(wire, decoders)
     measured = {}
     for topic, tol in TOLERANCE.items():
         assert len(bag[topic]) == STEPS and len(on_wire[topic]) >= STEPS - MISSED, topic
@@ -210,12 +194,10 @@ def test_a_lock_step_run_carries_what_its_export_writes(tmp_path, simulated, fra
             worst = max(worst, largest_difference(w, e))
         measured[topic] = worst
         assert worst <= tol, (topic, worst)
-    # the plant logs no plan (its ControlStep has none): no path in its export
-    assert np.isnan(read_log(log).dnu).all() and "/predicted_path" not in bag
     path = on_wire["/predicted_path"]
-    assert len(path) >= STEPS - MISSED and path.keys() <= sim_bag["/predicted_path"].keys()
-    decode = sim_decoders["/predicted_path"]
+    assert len(bag["/predicted_path"]) == STEPS and len(path) >= STEPS - MISSED
+    decode = decoders["/predicted_path"]
     measured["/predicted_path"] = max(largest_difference(
-        decode(raw), decode(sim_bag["/predicted_path"][ns])) for ns, raw in path.items())
+        decode(raw), decode(bag["/predicted_path"][ns])) for ns, raw in path.items())
     print(frames, {t: len(on_wire[t]) for t in on_wire}, measured)
     assert measured["/predicted_path"] <= PATH_TOLERANCE

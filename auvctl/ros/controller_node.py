@@ -367,9 +367,11 @@ class ControllerNode(Node):
         held = "tau(k-1)" if F is None else "F(k-1)"
         msg = "; ".join(notes) or (f"degraded: no plan left, {held} held"
                                    if out.degraded else "ok")
+        # the plan too, so that the lock-step plant's log has it (and its export a path)
+        plan = {} if out.dnu is None else {"dnu": wire.floats_text(out.dnu)}
         statuses.append(wire.status(STEP_STATUS, level, msg, k=k, degraded=out.degraded,
                                     step_time=step_time, **self.counts,
-                                    **self._thrust_values(F, out.thrust_clipped)))
+                                    **self._thrust_values(F, out.thrust_clipped), **plan))
         sent.append((self.pub_diag, self._diag(h, statuses)))
         self.answer = (ns, x, sent)
 

@@ -262,6 +262,17 @@ class LockStepController(Node):
         self._set_input(out, u, None)
         return out
 
+    def _plan(self, text: str | None) -> Array | None:
+        """The plan ``Delta nu(k+j|k)`` (N, 6) of the step status's ``dnu``
+        (`wire.floats_text`), or None (none sent, or not N x 6 numbers)."""
+        if text is None:
+            return None
+        try:
+            d = wire.floats_of_text(text)
+        except ValueError:
+            return None
+        return d.reshape(self.horizon, 6) if d.size == 6 * self.horizon else None
+
     def _set_input(self, out: ControlStep, u: Array, clipped: str | None) -> None:
         """Put the input ``u`` into ``out``: ``tau``, or the forces with ``tau = T F``
         and the controller's clip (``clipped``: its `wire.floats_text`, or None)."""
@@ -320,6 +331,7 @@ class LockStepController(Node):
                     elif s.name == STEP_STATUS:
                         step = wire.values(s)
                         out.degraded = step.get("degraded") == "True"
+                        out.dnu = self._plan(step.get("dnu"))
                         if "step_time" in step:  # not on a failed step's report
                             self.stats.controller.append(float(step["step_time"]))
         return step
