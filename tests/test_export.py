@@ -392,3 +392,15 @@ def test_inflated_obstacles_are_the_nodes_markers(tmp_path):
             == [node.pose.position.x, node.pose.position.y, node.pose.position.z]
         assert list(mk["color"].values()) \
             == pytest.approx([node.color.r, node.color.g, node.color.b, node.color.a])
+
+
+def test_no_path_leaves_out_the_predicted_path_only(log, exported, tmp_path):
+    path = tmp_path / "no_path.mcap"
+    result = invoke("export", log, "-o", path, "--no-path")
+    assert result.exit_code == 0, result.output
+    msgs, times, _ = _read(path)
+    full, full_times, _ = exported["ned"]
+    assert "/predicted_path" not in msgs
+    assert {t: len(m) for t, m in msgs.items()} == {
+        t: len(m) for t, m in full.items() if t != "/predicted_path"}
+    assert times["/odometry"] == full_times["/odometry"]

@@ -13,9 +13,10 @@ from auvctl.cli.common import WireFrames, out, paragraphs, user_errors
 HELP = paragraphs(
     "Write a log as an MCAP file of ROS 2 messages, for Foxglove or ros2 bag play.",
     "The channels are those the ROS nodes publish (odometry, reference, reachable, wrench, "
-    "tf, clock; estimate, measurement and thrust when the log has them; the predicted "
-    "path), stamped with the simulated time, in the frames of --frames; no ROS install is "
-    "needed. The scenario and the log's attributes are the file's metadata.",
+    "clock, diagnostics, the predicted path; estimate, measurement, thrust and obstacles "
+    "when the log has them) and tf and the tracking error, stamped with the simulated "
+    "time, in the frames of --frames; no ROS install is needed. The scenario and the "
+    "log's attributes are the file's metadata. Foxglove layouts: docs/foxglove/.",
 )
 EPILOG = (
     "[bold]Examples[/]\n\n"
@@ -38,10 +39,15 @@ def export(
                      "body FRD) or enu (REP-103: world ENU, body FLU), as the ROS nodes' "
                      "parameter frames."),
     ] = WireFrames.ned,
+    path: Annotated[
+        bool,
+        typer.Option("--path/--no-path", help="Write /predicted_path (most of the file: "
+                     "without it, the file is smaller than the log)."),
+    ] = True,
 ) -> None:
     """Write a log as an MCAP file of ROS 2 messages."""
     with user_errors():
         from auvctl.export import export_mcap
 
-        path = export_mcap(log, output, frames.value)
-    out.print(f"MCAP written to [bold]{escape(str(path))}[/]", soft_wrap=True)
+        written = export_mcap(log, output, frames.value, predicted_path=path)
+    out.print(f"MCAP written to [bold]{escape(str(written))}[/]", soft_wrap=True)
