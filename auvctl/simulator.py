@@ -552,6 +552,15 @@ def _record_state(res: SimulationResult, k: int, t: float, x: Array, plant: Plan
         res.thrust_actual[k] = plant.thrust_actual
 
 
+def _notify(on_step: StepCallback | None, on_row: RowCallback | None,
+            res: SimulationResult, k: int, t: float, out: ControlStep, dt: float) -> None:
+    """Row ``k`` is recorded: the progress callback, then the row's reader."""
+    if on_step is not None:
+        on_step(k, len(res.time), t, out, dt)
+    if on_row is not None:
+        on_row(res, k)
+
+
 def simulate(
     plant: Plant,
     controller: Controller,
@@ -653,10 +662,7 @@ def simulate(
             dt = _time.perf_counter() - t0
             res.step_time[k] = dt
             u, tau = _record(res, k, out, thrusters)
-            if on_step is not None:
-                on_step(k, n, t, out, dt)
-            if on_row is not None:
-                on_row(res, k)
+            _notify(on_step, on_row, res, k, t, out, dt)
             if k == n - 1:
                 break
             x_next = plant.advance(x, u, Ts, substeps)
