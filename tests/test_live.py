@@ -182,9 +182,12 @@ def test_a_port_in_use_is_one_message_and_exit_2_with_no_log(tmp_path):
     assert not log.exists()
 
 
-def test_port_and_wait_need_live():
-    result = invoke(*RUN, "--wait")
+@pytest.mark.parametrize("option", [["--wait"], ["--port", "8765"], ["--pace", "fast"],
+                                    ["--frames", "enu"]])
+def test_the_live_options_need_live(option, tmp_path):
+    result = invoke(*RUN, *option, "-o", tmp_path / "x.h5")
     assert result.exit_code == 2 and "--live" in result.output
+    assert not (tmp_path / "x.h5").exists()
 
 
 def test_with_nobody_connected_nothing_is_sent(tmp_path):

@@ -95,31 +95,34 @@ PortOption = Annotated[
                  "0: any free port, printed).", show_default=False, rich_help_panel=LIVE),
 ]
 PaceOption = Annotated[
-    LivePace,
+    LivePace | None,
     typer.Option("--pace", help="real: one simulated second per second of wall time; "
-                 "fast: as fast as the run goes.", rich_help_panel=LIVE),
+                 "fast: as fast as the run goes.", show_default="real",
+                 rich_help_panel=LIVE),
 ]
 WaitOption = Annotated[
     bool, typer.Option("--wait", help="Hold the first step until a client subscribes.",
                        rich_help_panel=LIVE)
 ]
 FramesOption = Annotated[
-    WireFrames, typer.Option("--frames", help="Frame convention of the live messages: ned or "
-                      "enu, as auvctl export --frames.", rich_help_panel=LIVE),
+    WireFrames | None,
+    typer.Option("--frames", help="Frame convention of the live messages: ned or enu, as "
+                 "auvctl export --frames.", show_default="ned", rich_help_panel=LIVE),
 ]
 
 
 def simulate(scenario: ScenarioArg = None, set_: SetOption = None, output: OutputOption = None,
              seed: SeedOption = None, from_log: FromOption = None, quiet: QuietOption = False,
              fast: FastOption = False, live: LiveOption = False, port: PortOption = None,
-             pace: PaceOption = LivePace.real, wait: WaitOption = False,
-             frames: FramesOption = WireFrames.ned) -> None:
+             pace: PaceOption = None, wait: WaitOption = False,
+             frames: FramesOption = None) -> None:
     """Simulate one scenario, print a summary and write the HDF5 log."""
     if (scenario is None) == (from_log is None):
         raise typer.BadParameter("give a SCENARIO or --from LOG.h5 (one of them)",
                                  param_hint="SCENARIO")
-    if not live and (port is not None or wait):
-        raise typer.BadParameter("--port and --wait go with --live", param_hint="--live")
+    if not live and (port is not None or pace is not None or wait or frames is not None):
+        raise typer.BadParameter("--port, --pace, --wait and --frames go with --live",
+                                 param_hint="--live")
     overrides = with_fast(set_, fast) + ([f"simulation.seed={seed}"] if seed is not None
                                          else [])
     with user_errors():
@@ -132,7 +135,8 @@ def simulate(scenario: ScenarioArg = None, set_: SetOption = None, output: Outpu
         if not quiet:
             err.print(f"simulating [bold]{escape(s.name)}[/] ({s.controller.type} "
                       f"controller, {s.simulation.duration:g} s, {s.simulation.steps} steps)")
-        view = _live_view(loaded, port, pace.value, wait, frames.value) if live else None
+        view = (_live_view(loaded, port, (pace or LivePace.real).value, wait,
+                           (frames or WireFrames.ned).value) if live else None)
         progress = run_progress(s.name, s.simulation.steps, s.simulation.Ts, quiet)
         with view or nullcontext(), progress as (report, caught):
             result = run_scenario(loaded, on_step=report, on_row=view)
