@@ -8,7 +8,9 @@ so a live view and an exported file of one run carry the same messages.
 
 It only reads the rows: the run's numbers, and so its log, are the same with and without
 it. While no client is subscribed it builds no message; what it costs then is one counter
-test per step (and the pacing, ``pace="real"``).
+test per step (and the pacing, ``pace="real"``). While one is, a row's messages are built
+and those of its channels encoded and sent; the predicted path (the model evaluated
+again) only while a client wants it.
 """
 
 from __future__ import annotations
@@ -36,6 +38,8 @@ DEFAULT_PORT = 8765
 #: topics sent once (at row 0) that a client subscribing later gets too, as a latched ROS
 #: topic's late subscriber does
 LATCHED = ("/obstacles/inflated",)
+#: the predicted path's channel, built only while a client wants it
+PATH_TOPIC, PATH_TYPE = "/predicted_path", "nav_msgs/Path"
 
 
 #: a client subscribes to its channels in one burst: ``wait`` goes on once none has
@@ -100,8 +104,9 @@ class LiveView:
     pace : {"real", "fast"}
         See `Pace`.
     wait : bool
-        Hold the first row until a client has subscribed (and `SETTLE` s more without a
-        new subscription, so that all its channels get row 0).
+        Hold the run after its first step, before sending it, until a client has
+        subscribed (and `SETTLE` s more without a new subscription, so that all its
+        channels get row 0).
     name : str
         The server's name, shown by the client.
 
@@ -119,6 +124,8 @@ class LiveView:
 
         if pace not in PACES:
             raise ValueError(f"pace must be one of {PACES}, not {pace!r}")
+        if frames not in fr.FRAMES:
+            raise ValueError(f"frames must be one of {fr.FRAMES}, not {frames!r}")
         self.frames, self.pace, self.wait = frames, pace, wait
         self.obstacles, self.model, self.grow = obstacles, model, grow
         self._latched: dict[str, tuple[str, dict[str, Any]]] = {}
@@ -135,6 +142,7 @@ class LiveView:
         self._channels: dict[str, Any] = {}
         self._start: float | None = None
         self.sent = 0
+        self.waiting = False
 
     @classmethod
     def for_scenario(cls, scenario: Scenario, **options: Any) -> LiveView:
@@ -173,28 +181,38 @@ class LiveView:
         return ch
 
     def advertise(self, res: SimulationResult) -> None:
-        """Make every channel of the run's rows (from row 0 of ``res``), so that a client
-        sees them all before the first message."""
-        for topic, datatype, msg in self._messages(res, 0):
+        """Make every channel of the run's rows (from row 0 of ``res``, and the predicted
+        path's even when row 0 has no plan), so that a client sees them all before the
+        first message."""
+        for topic, datatype, msg in self._messages(res, 0, path=False):
             self._channel(topic, datatype)
             if topic in LATCHED:
                 self._latched[topic] = (datatype, msg)
+        if self.model is not None:
+            self._channel(PATH_TOPIC, PATH_TYPE)
 
-    def _messages(self, res: SimulationResult, k: int) -> Any:
+    def _messages(self, res: SimulationResult, k: int, path: bool) -> Any:
+        """Row ``k``'s messages (`auvctl.export.step_messages`), and its predicted path
+        when ``path`` (the model evaluated again: the costly one)."""
         from auvctl.export import path_message, step_messages
 
         yield from step_messages(res, k, self.frames, self.obstacles, grow=self.grow)
-        if self.model is not None:
+        if path and self.model is not None:
             msg = path_message(res, k, self.frames, self.model)
             if msg is not None:
-                yield "/predicted_path", "nav_msgs/Path", msg
+                yield PATH_TOPIC, PATH_TYPE, msg
 
     def __call__(self, res: SimulationResult, k: int) -> None:
-        """Send row ``k`` of ``res`` (the run's ``on_row``)."""
+        """Send row ``k`` of ``res`` (the run's ``on_row``) at its time (`Pace`)."""
         if k == 0:
             self.advertise(res)
             if self.wait:
+                self.waiting = True  # still True if Ctrl-C ends the wait
                 self._subs.wait()
+                self.waiting = False
+        # paced before sending: row k leaves k Ts after row 0, and an interrupt while
+        # waiting leaves it unsent as it leaves it out of the log
+        self._pace(float(res.time[k]))
         if self._subs.count:
             from auvctl.export import ns_of_time
 
@@ -203,9 +221,9 @@ class LiveView:
             late = self._subs.take_new() & self._latched.keys()
             for topic in late if k else ():
                 self._send(topic, *self._latched[topic], ns)
-            for topic, datatype, msg in self._messages(res, k):
+            path = self._channels[PATH_TOPIC].has_sinks() if self.model is not None else False
+            for topic, datatype, msg in self._messages(res, k, path):
                 self._send(topic, datatype, msg, ns)
-        self._pace(float(res.time[k]))
 
     def _send(self, topic: str, datatype: str, msg: dict[str, Any], ns: int) -> None:
         """``msg`` on ``topic`` at ``ns`` (log time), if a client is subscribed to it."""

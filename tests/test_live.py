@@ -7,11 +7,13 @@ from __future__ import annotations
 import json
 import os
 import re
+import signal
 import socket
 import struct
 import subprocess
 import sys
 import threading
+import time
 from collections import defaultdict
 from pathlib import Path
 
@@ -235,3 +237,19 @@ def test_a_run_with_obstacles_streams_them_and_the_inflated_set(tmp_path):
     grown = [m for m in inflated.markers if m.action == 0]
     want = o.radius + load_vehicle(s.vehicle).spec.hull_radius + s.avoidance.margin
     assert len(grown) == 1 and grown[0].scale.x == pytest.approx(2 * want)
+
+
+def test_ctrl_c_while_waiting_for_a_client_ends_with_no_log(tmp_path):
+    log = tmp_path / "w.h5"
+    proc = _auvctl(*RUN, "-o", log, "--live", "--port", "0", "--wait")
+    try:
+        _url(proc)  # serving, and about to wait
+        time.sleep(1)
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(60) == 130
+        assert "no log written" in proc.stderr.read()
+    finally:
+        proc.kill()
+        proc.stdout.close()
+        proc.stderr.close()
+    assert not log.exists()

@@ -51,6 +51,7 @@ out = Console(highlight=False)
 # messages are never wrapped: a path or key split over two lines cannot be copied
 err = Console(stderr=True, highlight=False, soft_wrap=True)
 
+
 class WireFrames(StrEnum):
     """The frame conventions of the ROS messages (`auvctl.ros.frames.FRAMES`)."""
 

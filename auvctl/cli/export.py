@@ -13,15 +13,17 @@ from auvctl.cli.common import WireFrames, out, paragraphs, user_errors
 HELP = paragraphs(
     "Write a log as an MCAP file of ROS 2 messages, for Foxglove or ros2 bag play.",
     "The channels are those the ROS nodes publish (odometry, reference, reachable, wrench, "
-    "clock, diagnostics, the predicted path; estimate, measurement, thrust and obstacles "
-    "when the log has them) and tf and the tracking error, stamped with the simulated "
-    "time, in the frames of --frames; no ROS install is needed. The scenario and the "
-    "log's attributes are the file's metadata. Foxglove layouts: docs/foxglove/.",
+    "clock, diagnostics, the predicted path; estimate, measurement, thrust, the obstacles "
+    "and their inflated set when the log has them) and tf and the tracking error, "
+    "stamped with the simulated time, in the frames of --frames; no ROS install is "
+    "needed. The scenario and the log's attributes are the file's metadata. Foxglove "
+    "layouts: docs/foxglove/.",
 )
 EPILOG = (
     "[bold]Examples[/]\n\n"
     "auvctl export outputs/case2_test2.h5\n\n"
-    "auvctl export outputs/case1_spiral.h5 -o runs/spiral.mcap --frames enu"
+    "auvctl export outputs/case1_spiral.h5 -o runs/spiral.mcap --frames enu\n\n"
+    "auvctl export outputs/case1_spiral.h5 --no-path   (a smaller file: no predicted path)"
 )
 
 

@@ -11,12 +11,14 @@ import typer
 from rich.markup import escape
 
 from auvctl.cli.common import (
+    EXIT_INTERRUPTED,
     FastOption,
     SetOption,
     WireFrames,
     check_writable,
     end_run,
     err,
+    fail,
     link_latest,
     output_path,
     paragraphs,
@@ -101,8 +103,8 @@ PaceOption = Annotated[
                  rich_help_panel=LIVE),
 ]
 WaitOption = Annotated[
-    bool, typer.Option("--wait", help="Hold the first step until a client subscribes.",
-                       rich_help_panel=LIVE)
+    bool, typer.Option("--wait", help="Hold the run after its first step until a client "
+                       "subscribes.", rich_help_panel=LIVE)
 ]
 FramesOption = Annotated[
     WireFrames | None,
@@ -140,6 +142,9 @@ def simulate(scenario: ScenarioArg = None, set_: SetOption = None, output: Outpu
         progress = run_progress(s.name, s.simulation.steps, s.simulation.Ts, quiet)
         with view or nullcontext(), progress as (report, caught):
             result = run_scenario(loaded, on_step=report, on_row=view)
+    if view is not None and view.waiting:
+        fail("interrupted while waiting for a client, before the run; no log written",
+             EXIT_INTERRUPTED)
     end_run(result, path, caught, quiet=quiet, substeps=s.simulation.substeps,
             after_write=link_latest if output is None else None)
 
