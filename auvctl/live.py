@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import threading
 import time
+import warnings
 from typing import TYPE_CHECKING, Any, Literal
 
 from auvctl.errors import AuvctlError
@@ -143,6 +144,8 @@ class LiveView:
         self._start: float | None = None
         self.sent = 0
         self.waiting = False
+        #: why the view stopped sending (None: it has not): the run goes on without it
+        self.failed: str | None = None
 
     @classmethod
     def for_scenario(cls, scenario: Scenario, **options: Any) -> LiveView:
@@ -213,17 +216,26 @@ class LiveView:
         # paced before sending: row k leaves k Ts after row 0, and an interrupt while
         # waiting leaves it unsent as it leaves it out of the log
         self._pace(float(res.time[k]))
-        if self._subs.count:
-            from auvctl.export import ns_of_time
+        if self._subs.count and self.failed is None:
+            try:
+                self._send_row(res, k)
+            except Exception as exc:  # a failure of the view must not end the run
+                self.failed = f"t = {float(res.time[k]):.3f} s: {type(exc).__name__}: {exc}"
+                warnings.warn(f"live view: stopped sending at {self.failed}; the run and its "
+                              "log go on", RuntimeWarning, stacklevel=2)
 
-            ns = ns_of_time(float(res.time[k]))
-            # a latched topic subscribed to after row 0 gets its message again
-            late = self._subs.take_new() & self._latched.keys()
-            for topic in late if k else ():
-                self._send(topic, *self._latched[topic], ns)
-            path = self._channels[PATH_TOPIC].has_sinks() if self.model is not None else False
-            for topic, datatype, msg in self._messages(res, k, path):
-                self._send(topic, datatype, msg, ns)
+    def _send_row(self, res: SimulationResult, k: int) -> None:
+        """Row ``k``'s messages to the channels a client wants (and a latched one's to a
+        client that subscribed to it since)."""
+        from auvctl.export import ns_of_time
+
+        ns = ns_of_time(float(res.time[k]))
+        late = self._subs.take_new() & self._latched.keys()
+        for topic in late if k else ():
+            self._send(topic, *self._latched[topic], ns)
+        path = self._channels[PATH_TOPIC].has_sinks() if self.model is not None else False
+        for topic, datatype, msg in self._messages(res, k, path):
+            self._send(topic, datatype, msg, ns)
 
     def _send(self, topic: str, datatype: str, msg: dict[str, Any], ns: int) -> None:
         """``msg`` on ``topic`` at ``ns`` (log time), if a client is subscribed to it."""

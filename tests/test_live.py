@@ -253,3 +253,32 @@ def test_ctrl_c_while_waiting_for_a_client_ends_with_no_log(tmp_path):
         proc.stdout.close()
         proc.stderr.close()
     assert not log.exists()
+
+
+def test_a_failure_of_the_view_is_a_warning_and_the_run_goes_on(monkeypatch):
+    import auvctl.export
+    from auvctl.live import LiveView
+    from auvctl.log import load_scenario_or_log
+    from auvctl.run import run_scenario
+
+    real, calls = auvctl.export.encode_cdr, []
+
+    def failing(datatype, msg):
+        calls.append(datatype)
+        if len(calls) == 20:
+            raise ValueError("made to fail")
+        return real(datatype, msg)
+
+    monkeypatch.setattr(auvctl.export, "encode_cdr", failing)
+    loaded = load_scenario_or_log("case2_test1", ["simulation.duration=1"], None)
+    box: dict = {}
+    with LiveView.for_scenario(loaded.scenario, port=0, pace="fast", wait=True) as view:
+        thread = threading.Thread(target=lambda: box.update(zip(("ch", "got"),
+                                                                 _watch(view.url), strict=True)))
+        thread.start()
+        with pytest.warns(RuntimeWarning, match="live view: stopped sending at t = "):
+            res = run_scenario(loaded, on_row=view)
+    thread.join(60)
+    assert res.complete and res.n == 11  # every row, after the view's failure too
+    assert view.sent == 19 and len(calls) == 20  # nothing sent after it
+    assert sum(len(v) for v in box["got"].values()) == 19
