@@ -359,16 +359,6 @@ def path_model(res: SimulationResult) -> PathModel | None:
         return None
 
 
-def _controller_state(res: SimulationResult, k: int) -> Array:
-    """The state (12,) the controller got at step ``k``: the estimate, else the
-    measurement, else the true state."""
-    for eta, nu in ((res.estimated_eta, res.estimated_nu),
-                    (res.measured_eta, res.measured_nu), (res.eta, res.nu)):
-        if eta is not None and nu is not None:
-            return np.concatenate((eta[k], nu[k]))
-    raise AssertionError("unreachable: the true state is always there")
-
-
 def predicted_row(res: SimulationResult, k: int, model: PathModel) -> Array | None:
     """``y(k+j|k)`` (N, 6), j = 1..N, of row ``k``'s plan, as the controller node
     computes its predicted path (`auvctl.controller.lpv.predicted_outputs` at the state
@@ -379,8 +369,8 @@ def predicted_row(res: SimulationResult, k: int, model: PathModel) -> Array | No
     dnu = res.dnu[k]
     if not np.all(np.isfinite(dnu)):
         return None
-    x = _controller_state(res, k)
-    x_prev = _controller_state(res, k - 1) if k > 0 else x
+    x = res.x_given_at(k)
+    x_prev = res.x_given_at(k - 1) if k > 0 else x
     return predicted_outputs(lpv_model(model.vehicle, x, model.Ts), x, x_prev, dnu)
 
 

@@ -295,15 +295,26 @@ class SimulationResult:
         """State ``[eta, nu]``, shape (n, 12)."""
         return np.hstack((self.eta, self.nu))
 
+    def _given(self) -> tuple[Array, Array]:
+        """The ``(eta, nu)`` series the controller was given: the estimate, else the
+        measurement, else the true state."""
+        if self.estimated_eta is not None:
+            return self.estimated_eta, self.estimated_nu
+        if self.measured_eta is not None:
+            return self.measured_eta, self.measured_nu
+        return self.eta, self.nu
+
     @property
     def x_given(self) -> Array:
         """What the controller was given as ``x(k)``, shape (n, 12): the estimate, else
         the measurement, else the true state (a replay feeds the controller this)."""
-        if self.estimated_eta is not None:
-            return np.hstack((self.estimated_eta, self.estimated_nu))
-        if self.measured_eta is not None:
-            return np.hstack((self.measured_eta, self.measured_nu))
-        return self.x
+        return np.hstack(self._given())
+
+    def x_given_at(self, k: int) -> Array:
+        """Row ``k`` of `x_given` (12,), without stacking the others (the live view asks
+        for one row while the run goes)."""
+        eta, nu = self._given()
+        return np.concatenate((eta[k], nu[k]))
 
     def fallback_count(self) -> dict[str, int]:
         """Steps on which each QP's answer was replaced by a fallback."""
