@@ -40,7 +40,13 @@ from auvctl.kinematics import Array
 from auvctl.metrics import pose_errors
 from auvctl.obstacles import Obstacle, ObstacleSettings, obstacles_from
 from auvctl.ros import frames as fr
-from auvctl.ros.solids import solid_of_obstacle
+from auvctl.ros.solids import (
+    INFLATED_COLOR,
+    INFLATED_NS,
+    OBSTACLE_COLOR,
+    UNBOUNDED_HEIGHT,
+    solid_of_obstacle,
+)
 from auvctl.ros.status import HARDWARE_ID, solve_status
 from auvctl.simulator import SOLVER_MESSAGE, SimulationResult
 
@@ -257,14 +263,14 @@ def diagnostics(records: dict[str, SolveRecord], ns: int, frames: fr.Frames,
 MARKER_TYPES = {"sphere": 2, "cylinder": 3}
 MARKER_ADD = 0
 MARKER_DELETEALL = 3
-#: the obstacles' colour, as `auvctl.ros.markers.marker_of_obstacle`'s default (grey)
-OBSTACLE_COLOR = {"r": 0.5, "g": 0.5, "b": 0.5, "a": 1.0}
-#: the inflated obstacles' colour (orange, translucent), namespace prefix and the height
-#: (m) of a cylinder of every depth: `auvctl.ros.markers`' ``INFLATED_COLOR``,
-#: ``INFLATED_NS`` and ``UNBOUNDED_HEIGHT`` (that module needs the message packages)
-INFLATED_COLOR = {"r": 1.0, "g": 0.5, "b": 0.0, "a": 0.4}
-INFLATED_NS = "inflated/"
-UNBOUNDED_HEIGHT = 1000.0
+
+
+def _rgba(c: tuple[float, float, float, float]) -> dict[str, float]:
+    return dict(zip("rgba", c, strict=True))
+
+
+#: the colours of the node's markers (`auvctl.ros.solids`), as std_msgs/ColorRGBA
+OBSTACLE_RGBA, INFLATED_RGBA = _rgba(OBSTACLE_COLOR), _rgba(INFLATED_COLOR)
 
 
 def log_obstacles(res: SimulationResult) -> list[Obstacle]:
@@ -302,7 +308,7 @@ def obstacle_markers(obstacles: list[Obstacle], t: float, ns: int,
     for i, o in enumerate(obstacles):
         p, scale = solid_of_obstacle(o, t, frames)
         out.append(_marker(header, ("scenario", i), MARKER_TYPES[o.shape], MARKER_ADD, p,
-                           scale, OBSTACLE_COLOR))
+                           scale, OBSTACLE_RGBA))
     return {"markers": out}
 
 
@@ -333,7 +339,7 @@ def inflated_markers(obstacles: list[Obstacle], grow: float,
     for i, o in enumerate(obstacles):
         p, scale = solid_of_obstacle(o, 0.0, frames, grow, UNBOUNDED_HEIGHT)
         out.append(_marker(header, (INFLATED_NS + "scenario", i), MARKER_TYPES[o.shape],
-                           MARKER_ADD, p, scale, INFLATED_COLOR))
+                           MARKER_ADD, p, scale, INFLATED_RGBA))
     return {"markers": out}
 
 

@@ -26,7 +26,13 @@ from visualization_msgs.msg import Marker
 from auvctl.kinematics import Array
 from auvctl.obstacles import Obstacle
 from auvctl.ros import frames as fr
-from auvctl.ros.solids import solid_of_obstacle
+from auvctl.ros.solids import (  # noqa: F401 (INFLATED_*, UNBOUNDED_HEIGHT: the node's names)
+    INFLATED_COLOR,
+    INFLATED_NS,
+    OBSTACLE_COLOR,
+    UNBOUNDED_HEIGHT,
+    solid_of_obstacle,
+)
 
 #: the marker types that are obstacles, and the names of the others (for the rejections)
 SHAPES = {Marker.SPHERE: "sphere", Marker.CYLINDER: "cylinder"}
@@ -37,11 +43,6 @@ TYPE_NAMES = ("ARROW", "CUBE", "SPHERE", "CYLINDER", "LINE_STRIP", "LINE_LIST", 
 SCALE_TOLERANCE = 1e-9
 #: ``1 - |z_axis . e_z|`` above which a cylinder marker is not vertical (about 0.08 deg)
 VERTICAL_TOLERANCE = 1e-6
-#: the height (m) an inflated cylinder of every depth is drawn with (a display needs one)
-UNBOUNDED_HEIGHT = 1000.0
-#: the inflated obstacles' colour (orange, translucent) and their namespace's prefix
-INFLATED_COLOR = (1.0, 0.5, 0.0, 0.4)
-INFLATED_NS = "inflated/"
 
 Key = tuple[str, int]
 
@@ -159,7 +160,7 @@ def sighting_of_marker(m: Marker, frames: str, world_frame: str, ns: int) -> Sig
 
 def marker_of_obstacle(o: Obstacle, t: float, frames: str, header: Header, key: Key,
                        grow: float = 0.0, unbounded_height: float = math.inf,
-                       color: tuple[float, float, float, float] = (0.5, 0.5, 0.5, 1.0),
+                       color: tuple[float, float, float, float] = OBSTACLE_COLOR,
                        ) -> Marker:
     """``o`` at time ``t`` (s, on ``o``'s clock) as an ADD marker named ``key = (ns, id)``,
     grown by ``grow`` m (radius, and a cylinder's span at both ends, as the QPs' rows

@@ -1,6 +1,6 @@
 """An obstacle as a marker's solid on the wire (no message package): where it is and how
-big, the geometry of `auvctl.ros.markers.marker_of_obstacle`, shared with the MCAP export
-(`auvctl.export`), which builds its messages without ROS."""
+big, the geometry and the colours of `auvctl.ros.markers.marker_of_obstacle`, shared with
+the MCAP export (`auvctl.export`), which builds its messages without ROS."""
 
 from __future__ import annotations
 
@@ -11,6 +11,14 @@ import numpy as np
 from auvctl.kinematics import Array
 from auvctl.obstacles import Obstacle
 from auvctl.ros import frames as fr
+
+#: an obstacle's colour (grey), as RGBA
+OBSTACLE_COLOR = (0.5, 0.5, 0.5, 1.0)
+#: the height (m) an inflated cylinder of every depth is drawn with (a display needs one)
+UNBOUNDED_HEIGHT = 1000.0
+#: the inflated obstacles' colour (orange, translucent) and their namespace's prefix
+INFLATED_COLOR = (1.0, 0.5, 0.0, 0.4)
+INFLATED_NS = "inflated/"
 
 
 def solid_of_obstacle(o: Obstacle, t: float, frames: fr.Frames, grow: float = 0.0,
